@@ -1,7 +1,9 @@
 """Time one 500 Hz VFDM cycle (all internal iterations, limiter, checks): target ≤ 200 µs (10 % of 2 ms).
 
-Usage: ``python bench/vfdm_cycle.py [--cycles 5000] [--iterations 10] [--variant paper|accumulating]``.
-Prints median / p90 / p99 / mean of ``VfdmSolver.solve`` on a slowly moving target, and the per-iteration cost.
+Usage: ``python bench/vfdm_cycle.py [--cycles 5000] [--iterations 10] [--variant paper|accumulating]
+[--pinocchio]``. Prints median / p90 / p99 / mean of ``VfdmSolver.solve`` on a slowly moving target, and the
+per-iteration cost; the paper variant runs through the compiled kernel (services.core.vfdm_kernel) unless
+``--pinocchio`` asks for the iterations through pinocchio's Python bindings.
 """
 from __future__ import annotations
 
@@ -45,12 +47,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cycles", type=int, default=5000)
     p.add_argument("--iterations", type=int, default=10)
     p.add_argument("--variant", choices=("paper", "accumulating"), default="paper")
+    p.add_argument("--pinocchio", action="store_true", help="iterate through pinocchio's bindings, not the kernel")
     args = p.parse_args(argv)
     robot = build_ur10e(pin.SE3(np.eye(3), np.array([0.0, 0.0, 0.1])))
     results = {}
     for iters in sorted({1, args.iterations}):
         solver = VfdmSolver(robot.model, robot.tcp_frame_id, robot.limits, IKGains(iterations=iters),
-                            VfdmParams(variant=args.variant))
+                            VfdmParams(variant=args.variant, compiled=not args.pinocchio))
         time_cycles(solver, 200)  # warm-up
         results[iters] = time_cycles(solver, args.cycles)
     t = results[args.iterations]
@@ -59,7 +62,8 @@ def main(argv: list[str] | None = None) -> int:
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"machine load average {load:.1f} on {os.cpu_count()} cores; p10 {p10:.0f} µs (least-disturbed cycles)")
     per_iter = (np.median(results[args.iterations]) - np.median(results[1])) / max(args.iterations - 1, 1) * 1e6
-    print(f"VFDM ({args.variant}) cycle with {args.iterations} iterations over {args.cycles} cycles: "
+    path = "compiled kernel" if solver.kernel is not None and args.variant == "paper" else "pinocchio bindings"
+    print(f"VFDM ({args.variant}, {path}) cycle with {args.iterations} iterations over {args.cycles} cycles: "
           f"median {med:.0f} µs, p90 {p90:.0f} µs, p99 {p99:.0f} µs, mean {t.mean() * 1e6:.0f} µs; "
           f"≈ {per_iter:.1f} µs per internal iteration; fixed cost ≈ {np.median(results[1]) * 1e6 - per_iter:.0f} µs")
     print(f"budget 200 µs (10 % of 2 ms): median {'within' if med <= 200 else 'OVER'} budget, "

@@ -100,6 +100,8 @@ class Supervisor:
             base += ["--lab", self.args.lab]
         if self.args.rt_priority and command in ("ods", "controller", "ftsensor"):
             base += ["--rt-priority", str(self.args.rt_priority)]
+        if self.args.time_driven and command in ("ods", "controller"):
+            base += ["--time-driven"]
         return base + list(extra)
 
     def plan(self) -> list[Child]:
@@ -293,6 +295,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quiet", action="store_true", help="do not echo the services' logs")
     p.add_argument("--rt-priority", type=int, default=0, metavar="1-99",
                    help="SCHED_FIFO priority for the 500 Hz loops (ods, controllers, sensors); needs root; 0 = off")
+    p.add_argument("--time-driven", action="store_true",
+                   help="the ODS and controllers tick only at their fixed phase, never early on arriving data")
     args = p.parse_args(argv)
     setup_logging("supervisor", "up", "info")
     try:

@@ -192,11 +192,12 @@ def test_good_minimal_scenario_takes_the_paper_defaults() -> None:
     assert sc.satellite[0].size_m == (0.2, 0.2, 0.1) and sc.ods.publish_hz == 100.0
 
 
-ALLOWED_IN_CORE = {"numpy", "pinocchio", "services"}
+ALLOWED_IN_CORE = {"numpy", "pinocchio", "numba", "services"}
 
 
 def test_pure_cores_import_no_io() -> None:
-    """services/core imports only the standard library, numpy and pinocchio (and other core modules)."""
+    """services/core imports only the standard library, numpy, pinocchio, numba (compiled kernels) and other core
+    modules."""
     import sys
 
     stdlib = set(sys.stdlib_module_names)

@@ -53,6 +53,103 @@ def test_loop_phase_sits_on_the_wall_clock_grid() -> None:
     assert abs((slot % loop.period_ns) - 700_000) < 50_000
 
 
+def _run_event_driven(rate_hz: float, phase_s: float, producer, ready, cycles: int):  # type: ignore[no-untyped-def]
+    """Run an event-driven loop for `cycles` ticks with `producer(wake)` feeding it from another thread; returns
+    (loop, [(tick monotonic ns, period start monotonic ns)])."""
+    loop = FixedRateLoop(rate_hz, phase_s=phase_s)
+    stop, wake = threading.Event(), threading.Event()
+    ticks: list[tuple[int, int]] = []
+    offset = time.time_ns() - time.monotonic_ns()
+    period = loop.period_ns
+
+    def tick(now: int) -> None:
+        ticks.append((now, ((now + offset) // period) * period - offset))
+        if len(ticks) >= cycles:
+            stop.set()
+
+    feeder = threading.Thread(target=producer, args=(wake, stop), daemon=True)
+    feeder.start()
+    t = threading.Thread(target=loop.run, args=(tick, stop, wake, ready))
+    t.start()
+    t.join(20)
+    stop.set()
+    feeder.join(5)
+    assert not t.is_alive()
+    return loop, ticks
+
+
+def test_event_driven_loop_ticks_when_the_data_of_the_period_is_in() -> None:
+    """Data published 2 ms into each 20 ms period wakes the loop (deadline 15 ms into the period): every tick
+    comes within a few ms of the data, long before the slot, one tick per period, all counted as triggered."""
+    period_ns = 20_000_000
+    stamps: list[int] = []
+
+    def producer(wake: threading.Event, stop: threading.Event) -> None:
+        while not stop.is_set():
+            now = time.time_ns()
+            start = (now // period_ns) * period_ns
+            target = start + 2_000_000 if now < start + 2_000_000 else start + period_ns + 2_000_000
+            time.sleep((target - now) / 1e9)
+            stamps.append(time.time_ns())
+            wake.set()
+
+    def ready(period_start_wall_ns: int) -> bool:
+        return bool(stamps) and stamps[-1] >= period_start_wall_ns
+
+    loop, ticks = _run_event_driven(50.0, 0.015, producer, ready, 15)
+    offsets_ms = [(now - start) / 1e6 for now, start in ticks[2:]]
+    assert all(1.9 < x < 12.0 for x in offsets_ms), offsets_ms  # after the data, well before the 15 ms slot
+    assert len({start for _, start in ticks}) == len(ticks)  # one tick per period
+    assert loop.stats.triggered >= len(ticks) - 2
+    assert loop.stats.deadline_misses == 0
+
+
+def test_event_driven_loop_falls_back_to_its_slot_without_data() -> None:
+    """Nothing arrives: the loop ticks at its slot (the deadline), never early, and counts no trigger."""
+
+    def producer(wake: threading.Event, stop: threading.Event) -> None:
+        while not stop.wait(0.003):
+            wake.set()  # deliveries that never make the period ready
+
+    loop, ticks = _run_event_driven(50.0, 0.010, producer, lambda _start: False, 8)
+    offsets_ms = [(now - start) / 1e6 for now, start in ticks]
+    assert all(9.9 < x < 18.0 for x in offsets_ms), offsets_ms
+    assert loop.stats.triggered == 0
+
+
+def test_deadline_miss_is_a_cycle_not_done_within_a_period_of_its_slot() -> None:
+    """A tick of 1.5 periods misses its deadline (slot + period) once; short ticks around it do not."""
+    loop = FixedRateLoop(100.0)
+    stop = threading.Event()
+    n = [0]
+
+    def tick(_now: int) -> None:
+        n[0] += 1
+        if n[0] == 5:
+            time.sleep(0.015)
+        if n[0] >= 12:
+            stop.set()
+
+    t = threading.Thread(target=loop.run, args=(tick, stop))
+    t.start()
+    t.join(10)
+    assert not t.is_alive()
+    assert loop.stats.deadline_misses == 1 + loop.stats.skipped, loop.stats
+
+
+def test_local_publisher_matching_follows_subscriptions_and_taps() -> None:
+    """`matching` is False with nobody listening, True once a subscription or a tap exists."""
+    bus = LocalBus(SimClock(0))
+    pub = bus.publisher("emu/estop")
+    assert not pub.matching
+    bus.latest("emu/*", EStop)
+    assert pub.matching
+    other = LocalBus(SimClock(0))
+    p2 = other.publisher("emu/x")
+    other.taps.append(lambda k, m, t: None)
+    assert p2.matching
+
+
 def test_local_bus_delivers_in_order_to_matching_holders_and_taps() -> None:
     """Latest keeps the newest, Inbox keeps all in order, wildcards match like Zenoh, taps see everything."""
     clock = SimClock(1000)
@@ -118,3 +215,40 @@ def test_service_refuses_a_bad_config_file(tmp_path: Path) -> None:
                          capture_output=True, text=True, timeout=60, cwd=Path(__file__).resolve().parents[1])
     assert out.returncode == 2 and "log_levle" in out.stderr and "ctl.toml" in out.stderr, out.stderr
     assert "Traceback" not in out.stderr
+
+
+def test_zenoh_publisher_skips_encoding_while_nobody_subscribes() -> None:
+    """Real sessions over loopback: with no subscriber a put is skipped (counted); once a subscriber has
+    declared itself (Zenoh's matching status), puts are encoded and delivered; after it leaves, skipped again."""
+    from services.interfaces.keys import Keys
+    from services.runtime.zenoh_bus import ZenohBus, ZenohOptions
+    from tests.support import free_port, wait_until
+
+    port = free_port()
+    keys = Keys()
+    a = ZenohBus(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), keys, "test", "a", watch_liveliness=False)
+    b: ZenohBus | None = ZenohBus(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",)), keys, "test", "b",
+                                  watch_liveliness=False)
+    try:
+        pub = a.publisher(keys.estop)
+        msg = EStop(timestamp=Time(1, 0), engaged=True)
+        pub.put(msg)
+        assert not pub.matching and pub.skipped == 1
+        inbox = b.inbox(keys.estop, EStop)  # type: ignore[union-attr]
+        wait_until(lambda: pub.matching, 5.0, "matching status after the subscription")
+
+        def delivered() -> bool:
+            pub.put(msg)  # the declaration race (STACK_NOTES): the first puts after matching may be lost
+            return bool(inbox.drain())
+
+        wait_until(delivered, 5.0, "a delivered message")
+        skipped = pub.skipped
+        b.close()
+        b = None
+        wait_until(lambda: not pub.matching, 5.0, "no match after the subscriber left")
+        pub.put(msg)
+        assert pub.skipped == skipped + 1
+    finally:
+        if b is not None:
+            b.close()
+        a.close()

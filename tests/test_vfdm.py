@@ -80,8 +80,11 @@ def _step_errors(solver: VfdmSolver, target: pin.SE3, steps: int) -> np.ndarray:
     q = Q_REG.copy()
     errs = []
     for _ in range(steps):
+        q_in = q
         q = solver.iterate(q, target, 1)
-        errs.append(np.linalg.norm(target.translation - solver.virtual.tcp_pose.translation))
+        kin = solver.kinematics_at(q_in)  # the TCP pose the step started from
+        assert kin is not None
+        errs.append(np.linalg.norm(target.translation - np.array(kin[0][1])))
     return np.array(errs)
 
 

@@ -36,8 +36,8 @@ from services.interfaces.messages import (
     Vector3,
 )
 from services.interfaces.scenario import Robot, Scenario
-from services.runtime.bus import Bus
-from services.runtime.service import Node
+from services.runtime.bus import Bus, Latest
+from services.runtime.service import Node, arrived_this_period
 
 log = logging.getLogger("orbitemu.controller")
 
@@ -143,6 +143,7 @@ class ControllerNode(Node):
         self.sat = scenario.satellite_of_robot(robot_id)
         self.rate_hz = self.robot_cfg.rate_hz
         self.cycle_s = 1.0 / self.rate_hz
+        self._servo_backlog_s = 0.0
         self.base_T_R = lab.base_T_R(robot_id)
         self.R_T_base = self.base_T_R.inverse()
         # Constant pieces of the frame transformations, cached (the arrays are pinocchio's own, so the products
@@ -217,6 +218,14 @@ class ControllerNode(Node):
             angular_velocity_base=R.dot(vec(st.twist.angular)) if moving else np.zeros(3),
         )
 
+    def wake_sources(self) -> list[Latest[SatelliteState]]:  # type: ignore[override]
+        """Live: tick as soon as this period's satellite state is in (the slot is the deadline)."""
+        return [self._sat_state]
+
+    def ready(self, period_start_ns: int) -> bool:
+        """The ODS state of this period has arrived."""
+        return arrived_this_period(self._sat_state.get(), period_start_ns, self.rate_hz)
+
     def tick(self, now_ns: int) -> None:
         """Read the robot, solve, command, publish."""
         now_s = now_ns * 1e-9
@@ -252,9 +261,12 @@ class ControllerNode(Node):
         # The robot's servo consumes one set-point per nominal cycle (UR: RTDE at 500 Hz on the robot's clock);
         # a late tick means the servo kept following the previous set-point for the extra time.
         self.backend.send(out.q_cmd, out.dq_cmd, self.cycle_s)
-        extra = period - self.cycle_s
-        if extra > 1e-9 and hasattr(self.backend, "advance"):
-            self.backend.advance(extra)
+        # A simulated robot follows the wall clock: a late tick leaves it on the old set-point for the extra time,
+        # an early one (event-driven ticks jitter around the grid) is paid back by the next late one.
+        self._servo_backlog_s = max(self._servo_backlog_s + period - self.cycle_s, -self.cycle_s)
+        if self._servo_backlog_s > 1e-9 and hasattr(self.backend, "advance"):
+            self.backend.advance(self._servo_backlog_s)
+            self._servo_backlog_s = 0.0
         if out.mode != self._mode or out.hold_reason != self._reason:
             (log.info if out.mode == "tracking" else log.warning)(
                 "mode %s", out.mode, extra={"robot": self.ident, "reason": out.hold_reason, "detail": out.message}
@@ -264,6 +276,8 @@ class ControllerNode(Node):
         self.cycle += 1
 
     def _publish(self, now_ns: int, q: np.ndarray, dq: np.ndarray, out: object, st: SatelliteState | None) -> None:
+        if not (self._pub_state.matching or self._pub_target.matching):
+            return  # nobody listens (headless, no recorder): nothing to build
         # TCP pose and twist at the measured joints: the kinematics the solver already computed there this cycle
         # (the numbers of `Ur10eModel.tcp_pose` and `ControllerCore.tcp_twist`); R_T_base · base_T_tcp in plain
         # floats (`pose_mul`: pinocchio's SE3 product, bit for bit).

@@ -40,6 +40,7 @@ from services.core.ik import (
     JointLimits,
     LimiterParams,
 )
+from services.core.vfdm_kernel import CompiledChain, SerialChain
 
 Variant = Literal["paper", "accumulating"]
 
@@ -88,6 +89,9 @@ class VfdmParams:
         limit_setpoints: apply the joint speed/acceleration/position limiter to the output.
         limiter: limiter parameters.
         virtual: inertias of the virtual model.
+        compiled: run the paper variant's iterations through the compiled kernel (services.core.vfdm_kernel)
+            where it applies (serial revolute chains, base-frame errors); the pinocchio path otherwise. Same
+            mathematics, results equal to ~1e-13 rad; ≈ 8× faster per cycle (bench/vfdm_cycle.py).
     """
 
     variant: Variant = "paper"
@@ -99,6 +103,7 @@ class VfdmParams:
     limit_setpoints: bool = True
     limiter: LimiterParams = field(default_factory=LimiterParams)
     virtual: VirtualModelParams = field(default_factory=VirtualModelParams)
+    compiled: bool = True
 
     @classmethod
     def cartesian_controllers(cls) -> VfdmParams:
@@ -217,6 +222,9 @@ class VfdmSolver(IKSolver):
         self.params = params if params is not None else VfdmParams()
         self._gains = gains if gains is not None else IKGains()
         self.virtual = VirtualModel(model, tcp_frame_id, self.params.virtual)
+        chain = SerialChain.from_model(self.virtual.model, tcp_frame_id) if self.params.compiled else None
+        #: The compiled iteration (None: the pinocchio path runs).
+        self.kernel = CompiledChain(chain) if chain is not None else None
         self.limits = limits
         self.limiter = JointLimiter(limits, self.params.limiter)
         self._dq_virtual = np.zeros(model.nv)
@@ -263,6 +271,8 @@ class VfdmSolver(IKSolver):
         accumulating = p.variant == "accumulating"
         ee_frame = p.end_effector_frame
         max_p, max_r = p.max_position_error_m, p.max_rotation_error_rad
+        if self.kernel is not None and not accumulating and not ee_frame and iterations >= 1:
+            return self._iterate_compiled(q, base_T_target, iterations, half_dt2)
         # Below these squared norms (plain-float estimate) the clamp is certainly inactive: the estimate and the
         # exact dot product differ by a few ulps, far inside the 1e-12 margin (see `_clamp_threshold`).
         lim_p2, lim_r2 = _clamp_threshold(max_p), _clamp_threshold(max_r)
@@ -346,6 +356,23 @@ class VfdmSolver(IKSolver):
             self._f_last = f
         return q
 
+    def _iterate_compiled(self, q: np.ndarray, base_T_target: pin.SE3, iterations: int, half_dt2: float) -> np.ndarray:
+        """:meth:`iterate` of the paper variant through the compiled kernel (the same steps and bookkeeping)."""
+        p, g, k = self.params, self._gains, self.kernel
+        assert k is not None
+        q = np.array(q, dtype=float)
+        self._kin_q = q.tobytes()
+        k.iterate(q, base_T_target, g.error_scale * g.p_translation, g.error_scale * g.p_rotation,
+                  p.max_position_error_m, p.max_rotation_error_rad, half_dt2, iterations)
+        w = k.w
+        n_p, n_r = w.out.tolist()
+        self._first_error = (n_p, n_r)
+        self._kin = ((tuple(w.R0.reshape(9).tolist()), tuple(w.p0.tolist())), w.J0.copy())
+        self._J_last = w.J.copy()
+        self._e[:] = w.f
+        self._f_last = w.f.copy()
+        return q
+
     def kinematics_at(self, q: np.ndarray) -> tuple[tuple[tuple[float, ...], tuple[float, ...]], np.ndarray] | None:
         """TCP pose (row-major rotation 9-tuple, translation 3-tuple) and LOCAL_WORLD_ALIGNED TCP Jacobian at
         joints ``q``, as the last :meth:`iterate` computed them in its first step; None unless that step was at
@@ -418,7 +445,9 @@ class VfdmSolver(IKSolver):
             e[:3] = e[:3] / k_t if k_t > 0.0 else 0.0
             e[3:] = e[3:] / k_r if k_r > 0.0 else 0.0
         # H⁻¹Jᵀe: the virtual model's own map (≈ J⁻¹e where regular, bounded by the link masses at singularities)
-        step = self.virtual.joint_acceleration(q_raw, J.T.dot(e))  # = J.T @ e (same BLAS call)
+        tau = J.T.dot(e)  # = J.T @ e (same BLAS call)
+        accel = self.kernel.joint_acceleration if self.kernel else self.virtual.joint_acceleration
+        step = accel(q_raw, tau)
         prev = self.limiter.q_prev if self.limiter.q_prev is not None else q_raw
         return (q_raw - prev) + step
 

@@ -429,14 +429,15 @@ class FtSensorNode(Node):
         isfinite = math.isfinite
         finite = (isfinite(f[0]) and isfinite(f[1]) and isfinite(f[2]) and isfinite(t[0]) and isfinite(t[1])
                   and isfinite(t[2]))
-        self._pub_raw.put(
-            RawWrench(
-                timestamp=stamp, sensor_id=self.ident, backend=self.backend.name,
-                wrench=Wrench(force=_vector3(f, finite), torque=_vector3(t, finite)),
-                status_word=raw.status_word, status=list(raw.status), faulty=raw.faulty or not finite,
-                saturated=raw.saturated, frame_id=f"sensor/{self.ident}",
+        if self._pub_raw.matching:  # the raw stream is for recorders and dashboards only
+            self._pub_raw.put(
+                RawWrench(
+                    timestamp=stamp, sensor_id=self.ident, backend=self.backend.name,
+                    wrench=Wrench(force=_vector3(f, finite), torque=_vector3(t, finite)),
+                    status_word=raw.status_word, status=list(raw.status), faulty=raw.faulty or not finite,
+                    saturated=raw.saturated, frame_id=f"sensor/{self.ident}",
+                )
             )
-        )
         fault = raw.error or ("status: " + ",".join(raw.status) if raw.faulty and raw.status else "")
         if raw.faulty and not fault:
             fault = "faulty reading"

@@ -34,7 +34,7 @@ from services.interfaces.scenario import Scenario, load_scenario
 from services.ods.engine import OdsEngine, SatelliteSpec
 from services.ods.wrench_input import ContactPackets, Push, PushSchedule, WrenchInput
 from services.runtime.bus import Bus, Inbox
-from services.runtime.service import Node
+from services.runtime.service import Node, arrived_this_period
 
 log = logging.getLogger("orbitemu.ods")
 
@@ -221,6 +221,16 @@ class OdsNode(Node):
         self._torque[:] = 0.0
 
     # ---- the cycle ------------------------------------------------------------------------------------------
+    def wake_sources(self) -> list[Inbox[ContactWrench]]:  # type: ignore[override]
+        """Live: tick as soon as every sensor's reading of this period is in (the slot is the deadline)."""
+        return list(self._inboxes.values())
+
+    def ready(self, period_start_ns: int) -> bool:
+        """Every sensor has delivered a wrench stamped in this period."""
+        return bool(self._inboxes) and all(
+            arrived_this_period(inbox.last, period_start_ns, self.rate_hz) for inbox in self._inboxes.values()
+        )
+
     def tick(self, now_ns: int) -> None:
         """Take wrenches, integrate up to `now`, publish states."""
         now_s = now_ns * 1e-9

@@ -54,6 +54,8 @@ class Latest(Generic[T]):
         self.count = 0
         self.rejected = 0
         self._seen = 0
+        #: Set after every delivery (live event-driven loops wait on it; None = nobody waits).
+        self.notify: threading.Event | None = None
 
     def offer(self, key: str, payload: bytes, recv_ns: int) -> None:
         """Transport side: decode and keep (malformed payloads are counted, never raised)."""
@@ -66,11 +68,15 @@ class Latest(Generic[T]):
             return
         self._item = Received(key, msg, recv_ns)
         self.count += 1
+        if self.notify is not None:
+            self.notify.set()
 
     def put_local(self, key: str, msg: T, recv_ns: int) -> None:
         """In-process side: keep an already-typed message (no serialisation)."""
         self._item = Received(key, msg, recv_ns)
         self.count += 1
+        if self.notify is not None:
+            self.notify.set()
 
     def get(self) -> Received[T] | None:
         """The newest message, or None if nothing arrived yet."""
@@ -94,6 +100,10 @@ class Inbox(Generic[T]):
         self._lock = threading.Lock()
         self.dropped = 0
         self.rejected = 0
+        #: The newest message ever received (kept across drains), for readiness checks.
+        self.last: Received[T] | None = None
+        #: Set after every delivery (live event-driven loops wait on it; None = nobody waits).
+        self.notify: threading.Event | None = None
 
     def offer(self, key: str, payload: bytes, recv_ns: int) -> None:
         """Transport side: decode and append."""
@@ -111,7 +121,11 @@ class Inbox(Generic[T]):
         with self._lock:
             if len(self._q) == self._q.maxlen:
                 self.dropped += 1
-            self._q.append(Received(key, msg, recv_ns))
+            rec = Received(key, msg, recv_ns)
+            self._q.append(rec)
+            self.last = rec
+        if self.notify is not None:
+            self.notify.set()
 
     def drain(self) -> list[Received[T]]:
         """Every message received since the last drain, oldest first."""
@@ -123,6 +137,12 @@ class Inbox(Generic[T]):
 
 class Publisher(Protocol):
     """Sends one message type on one key."""
+
+    @property
+    def matching(self) -> bool:
+        """True while some subscriber (or recording tap) would receive what is put: a node may skip building a
+        message nobody receives."""
+        ...
 
     def put(self, msg: msgspec.Struct) -> None:
         """Publish a message."""
@@ -167,12 +187,23 @@ class LocalPublisher:
         self._holders: list[Latest | Inbox] | None = None  # type: ignore[type-arg]
         self._generation = -1
 
-    def put(self, msg: msgspec.Struct) -> None:
-        """Deliver to subscribers and to the bus taps (the simulation's recorder)."""
+    @property
+    def matching(self) -> bool:
+        """A local subscription or a tap exists for this key."""
+        bus = self._bus
+        self._rematch()
+        return bool(self._holders) or bool(bus.taps)
+
+    def _rematch(self) -> None:
         bus = self._bus
         if self._generation != bus._generation:  # a subscription was added since: match again
             self._holders = bus._holders_for(self.key)
             self._generation = bus._generation
+
+    def put(self, msg: msgspec.Struct) -> None:
+        """Deliver to subscribers and to the bus taps (the simulation's recorder)."""
+        bus = self._bus
+        self._rematch()
         now = bus.clock.now_ns()
         key = self.key
         for h in self._holders:  # type: ignore[union-attr]

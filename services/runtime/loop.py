@@ -1,8 +1,17 @@
-"""A fixed-rate loop with overrun accounting (wall clock, live mode).
+"""A fixed-rate loop with overrun and deadline accounting (wall clock, live mode).
 
 Ticks are scheduled on an absolute grid (`t0 + k·period`), so jitter never accumulates; a tick that starts
-later than `overrun_tolerance` after its slot counts as an overrun, and when the loop falls more than one
-period behind it skips the missed slots (counted) instead of bursting to catch up.
+later than `overrun_tolerance` after its slot counts as an overrun (a late start), and when the loop falls more
+than one period behind it skips the missed slots (counted) instead of bursting to catch up.
+
+Event-driven (optional): a loop given a `wake` event and a `ready(period_start_ns)` predicate ticks as soon as
+the data of this period has arrived (e.g. the ODS on the sensors' readings, a controller on its satellite's
+state), at the latest at its slot, which is then a deadline. One tick per period either way: the data flow
+sensor → ODS → controller completes within one period without the slack a fixed phase offset must leave.
+
+A *deadline miss* is a cycle that did not complete within one period of its slot (the implicit deadline
+slot + period: the next cycle was due before this one was done), or a skipped slot. For a controller that is a
+500 Hz cycle whose set-point was not out before the next one was due.
 """
 
 from __future__ import annotations
@@ -15,12 +24,15 @@ from dataclasses import dataclass, field
 
 @dataclass
 class LoopStats:
-    """What the loop measured: cycles run, overruns (late starts), skipped slots, lateness and tick cost."""
+    """What the loop measured: cycles run, overruns (late starts), skipped slots, deadline misses (periods without
+    a completed tick), ticks started by data before their slot, lateness and tick cost."""
 
     rate_hz: float
     cycles: int = 0
     overruns: int = 0
     skipped: int = 0
+    deadline_misses: int = 0
+    triggered: int = 0
     max_lateness_s: float = 0.0
     max_tick_s: float = 0.0
     total_tick_s: float = 0.0
@@ -79,25 +91,67 @@ class FixedRateLoop:
         slot = (wall // self.period_ns + 1) * self.period_ns + self.phase_ns % self.period_ns
         return slot - offset
 
-    def run(self, tick: Callable[[int], None], stop: threading.Event) -> None:
-        """Loop until `stop` is set. Sleeps to just before each slot, then spins briefly for precision."""
-        next_ns = self.first_slot()
+    def _wait_until(self, deadline_ns: int, stop: threading.Event) -> None:
+        """Sleep to just before `deadline_ns`, then spin (`spin_s`) for precision."""
+        wait = deadline_ns - self._mono()
+        if wait > self.spin_ns:
+            stop.wait((wait - self.spin_ns) / 1e9)
+            if stop.is_set():
+                return
+        while self._mono() < deadline_ns:
+            pass
+
+    def _wait_for_data(
+        self, open_ns: int, deadline_ns: int, stop: threading.Event, wake: threading.Event, ready: Callable[[int], bool]
+    ) -> bool:
+        """From `open_ns` (the period's start) until `deadline_ns`, wait for `ready`; True if the data came first.
+
+        `ready` gets the period's start on the wall clock [ns] (message stamps are wall-clock times)."""
+        if open_ns > self._mono():
+            self._wait_until(open_ns, stop)
+        period_start_wall = open_ns + (time.time_ns() - self._mono())
         while not stop.is_set():
-            now = self._mono()
-            wait = next_ns - now
-            if wait > self.spin_ns:
-                stop.wait((wait - self.spin_ns) / 1e9)
+            wake.clear()  # before the check: a delivery after it sets the event again
+            if ready(period_start_wall):
+                return True
+            remaining = deadline_ns - self._mono()
+            if remaining <= 0:
+                return False
+            wake.wait(remaining / 1e9)
+        return False
+
+    def run(
+        self,
+        tick: Callable[[int], None],
+        stop: threading.Event,
+        wake: threading.Event | None = None,
+        ready: Callable[[int], bool] | None = None,
+    ) -> None:
+        """Loop until `stop` is set: one tick per period, at its slot or (event-driven) when `ready` says so."""
+        next_ns = self.first_slot()
+        phase = (self.phase_ns or 0) % self.period_ns
+        while not stop.is_set():
+            if wake is not None and ready is not None:
+                early = self._wait_for_data(next_ns - phase, next_ns, stop, wake, ready)
                 if stop.is_set():
                     break
-            while self._mono() < next_ns:
-                pass
+                if not early:
+                    self._wait_until(next_ns, stop)
+            else:
+                early = False
+                self._wait_until(next_ns, stop)
+            if stop.is_set():
+                break
             start = self._mono()
             late = start - next_ns
             tick(start)
             end = self._mono()
-            self.stats.record(late / 1e9, (end - start) / 1e9, late > self.tolerance_ns)
+            self.stats.record(max(late, 0) / 1e9, (end - start) / 1e9, late > self.tolerance_ns)
+            self.stats.triggered += int(early)
             next_ns += self.period_ns
+            self.stats.deadline_misses += int(end > next_ns)  # implicit deadline: release (slot) + period
             if end > next_ns + self.period_ns:  # more than a period behind: skip missed slots
                 missed = (end - next_ns) // self.period_ns
                 self.stats.skipped += int(missed)
+                self.stats.deadline_misses += int(missed)
                 next_ns += missed * self.period_ns

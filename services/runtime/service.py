@@ -26,7 +26,7 @@ import msgspec
 from services.interfaces.keys import Keys
 from services.interfaces.messages import ServiceStatus, Time
 from services.interfaces.tomlconfig import ConfigError, load
-from services.runtime.bus import Bus
+from services.runtime.bus import Bus, Inbox, Latest, Received
 from services.runtime.loop import FixedRateLoop, LoopStats
 from services.runtime.zenoh_bus import ZenohBus, ZenohOptions, add_zenoh_args, options_from_args
 
@@ -123,12 +123,29 @@ class Node(ABC):
     def tick(self, now_ns: int) -> None:
         """One cycle at bus-clock time `now_ns`."""
 
+    def wake_sources(self) -> list[Latest | Inbox]:  # type: ignore[type-arg]
+        """Subscriptions whose deliveries may start this period's tick early (live, event-driven); [] = none."""
+        return []
+
+    def ready(self, period_start_ns: int) -> bool:
+        """True once the data this period's tick waits for has arrived (message stamps ≥ `period_start_ns`, the
+        wall-clock start of the current period). Only asked when `wake_sources` is not empty."""
+        return False
+
     def status(self) -> tuple[str, str, dict[str, float | int | str | bool]]:
         """(state, message, details) for the periodic status message."""
         return "running", "", {}
 
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release hardware, hold robots; called once on shutdown."""
+
+
+def arrived_this_period(rec: Received | None, period_start_ns: int, rate_hz: float) -> bool:  # type: ignore[type-arg]
+    """True if the message in `rec` was stamped in the current period (its `timestamp` ≥ the period's wall-clock
+    start, less a quarter period for the clock offset between two synchronised lab machines)."""
+    if rec is None:
+        return False
+    return rec.msg.timestamp.to_ns() >= period_start_ns - round(0.25e9 / rate_hz)  # type: ignore[attr-defined]
 
 
 class StatusPublisher:
@@ -159,7 +176,13 @@ class StatusPublisher:
                 cycles=s.cycles if s else 0,
                 overruns=s.overruns if s else 0,
                 max_lateness_s=s.max_lateness_s if s else 0.0,
-                details=details,
+                deadline_misses=s.deadline_misses if s else 0,
+                details=details if not s else {
+                    **details, "loop_skipped": s.skipped, "loop_triggered": s.triggered,
+                    "loop_max_tick_ms": round(s.max_tick_s * 1e3, 3),
+                    "loop_mean_tick_ms": round(s.mean_tick_s * 1e3, 3),
+                    "loop_lateness_hist": "/".join(map(str, s.lateness_hist)),
+                },
             )
         )
 
@@ -182,6 +205,8 @@ def base_parser(prog: str, description: str, needs_id: bool) -> argparse.Argumen
     p.add_argument("--log-format", default="", choices=["", "logfmt", "json"], help="log line format")
     p.add_argument("--rt-priority", type=int, default=0, metavar="1-99",
                    help="run the loop with SCHED_FIFO at this priority (needs root or CAP_SYS_NICE; 0 = off)")
+    p.add_argument("--time-driven", action="store_true",
+                   help="tick only at the fixed phase of the time grid, never early on arriving data")
     add_zenoh_args(p)
     return p
 
@@ -197,6 +222,17 @@ def set_realtime(priority: int) -> str:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except (PermissionError, OSError, AttributeError) as err:
         return f"SCHED_FIFO {priority} not permitted ({err}); running with normal scheduling"
+    # Every thread of the process, as systemd's CPUSchedulingPolicy=fifo gives them: Zenoh's I/O threads carry
+    # the loop's input and output, a normal-priority I/O thread would be preempted by other processes' loops.
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = []
+    for tid in tids:
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+        except OSError:  # a thread that just ended
+            pass
     return ""
 
 
@@ -263,7 +299,7 @@ def run_node_service(
     stop = threading.Event()
     install_stop_signals(stop)
     try:
-        bus = ZenohBus(zenoh_options(args, cfg), keys, service, ident)
+        bus = ZenohBus(zenoh_options(args, cfg), keys, service, ident, announce=False)
     except Exception as err:  # zenoh raises its own error type
         log.error("cannot open the Zenoh session", extra={"error": str(err)})
         return 3
@@ -282,20 +318,29 @@ def run_node_service(
         problem = set_realtime(args.rt_priority)
         if problem:
             log.warning(problem)
+        bus.announce()  # alive = built and about to tick (peers gate their start on it)
         loop = FixedRateLoop(node.rate_hz, phase_s=node.phase_s)
         status = StatusPublisher(bus, keys, node, loop.stats)
-        log.info("started", extra={"rate_hz": node.rate_hz, "key_prefix": keys.prefix})
+        wake: threading.Event | None = None
+        sources = [] if args.time_driven else node.wake_sources()
+        if sources:
+            wake = threading.Event()
+            for holder in sources:
+                holder.notify = wake
+        log.info("started", extra={"rate_hz": node.rate_hz, "key_prefix": keys.prefix,
+                                   "scheduling": "event-driven" if wake else "time-driven"})
 
         def tick(_mono_ns: int) -> None:
             bus.poll_queries()
             node.tick(bus.clock.now_ns())
             status.maybe_publish()
 
-        loop.run(tick, stop)
+        loop.run(tick, stop, wake, node.ready if wake else None)
         status.maybe_publish(force=True)
         log.info(
             "stopped",
             extra={"cycles": loop.stats.cycles, "overruns": loop.stats.overruns, "skipped": loop.stats.skipped,
+                   "deadline_misses": loop.stats.deadline_misses, "triggered": loop.stats.triggered,
                    "max_lateness_ms": round(loop.stats.max_lateness_s * 1e3, 3)},
         )
         return 0

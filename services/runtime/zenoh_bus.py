@@ -103,12 +103,29 @@ class ZenohPublisher:
             priority=priority,
         )
 
+        # Zenoh tells a publisher whether any subscriber matches its key: nothing is encoded for nobody.
+        self._listener = self._pub.declare_matching_listener(self._on_matching)
+        self._matching = bool(self._pub.matching_status.matching)
+        self.skipped = 0
+
+    def _on_matching(self, status: zenoh.MatchingStatus) -> None:
+        self._matching = bool(status.matching)
+
+    @property
+    def matching(self) -> bool:
+        """Some subscriber matches this key (Zenoh's matching status)."""
+        return self._matching
+
     def put(self, msg: msgspec.Struct) -> None:
-        """Publish."""
+        """Publish (skipped, and counted, while no subscriber matches: Zenoh would drop it anyway)."""
+        if not self._matching:
+            self.skipped += 1
+            return
         self._pub.put(codec.encode(msg))
 
     def undeclare(self) -> None:
         """Release the publisher."""
+        self._listener.undeclare()
         self._pub.undeclare()
 
 
@@ -123,6 +140,7 @@ class ZenohBus:
         ident: str,
         clock: Clock | None = None,
         watch_liveliness: bool = True,
+        announce: bool = True,
     ) -> None:
         self.clock = clock or WallClock()
         self.keys = keys
@@ -137,7 +155,16 @@ class ZenohBus:
             self._decl.append(
                 self.session.liveliness().declare_subscriber(keys.alive_all, self._on_alive, history=True)
             )
-        self.token = self.session.liveliness().declare_token(keys.alive(service, ident))
+        self._alive_key = keys.alive(service, ident)
+        self.token: zenoh.LivelinessToken | None = None
+        if announce:
+            self.announce()
+
+    def announce(self) -> None:
+        """Declare this process's liveliness token (peers see it alive from now on). A service announces
+        itself once its node is built and about to tick, not while it is still loading models."""
+        if self.token is None:
+            self.token = self.session.liveliness().declare_token(self._alive_key)
 
     # ---- liveliness ------------------------------------------------------------------------------------------
     def _on_alive(self, sample: zenoh.Sample) -> None:
@@ -234,8 +261,9 @@ class ZenohBus:
     def close(self) -> None:
         """Undeclare everything and close the session (always do this: an open session hangs exit)."""
         try:
-            self.token.undeclare()
-        except Exception:
+            if self.token is not None:
+                self.token.undeclare()
+        except Exception:  # the session may already be gone
             pass
         self.session.close()
 
