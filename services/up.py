@@ -42,6 +42,11 @@ STARTUP_TIMEOUT_S = 90.0
 GRACE_S = 5.0
 
 
+#: SCHED_FIFO priority of each 500 Hz service relative to `--rt-priority`: against the data flow, so the hop that
+#: finishes a period's chain (the controller, whose set-point has a deadline) is never waiting for an earlier one.
+RT_PRIORITY_OFFSET = {"controller": 0, "ods": -1, "ftsensor": -2}
+
+
 def free_port() -> int:
     """A free TCP port on loopback (bound and released; a race is possible but harmless: zenoh then fails loudly)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -98,8 +103,9 @@ class Supervisor:
             "--key-prefix", self.keys.prefix, "--log-level", self.args.log_level]
         if self.args.lab:
             base += ["--lab", self.args.lab]
-        if self.args.rt_priority and command in ("ods", "controller", "ftsensor"):
-            base += ["--rt-priority", str(self.args.rt_priority)]
+        if self.args.rt_priority and command in RT_PRIORITY_OFFSET:
+            prio = max(1, self.args.rt_priority + RT_PRIORITY_OFFSET[command])
+            base += ["--rt-priority", str(prio)]
         if self.args.time_driven and command in ("ods", "controller"):
             base += ["--time-driven"]
         return base + list(extra)
