@@ -45,7 +45,13 @@ class FakeWorld:
         self.pub_s = tap.session.declare_publisher("emu/sat/sat1/state")
         self.stop = threading.Event()
         self.t0 = time.time()
-        threading.Thread(target=self._run, daemon=True).start()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        """Stop publishing and wait for the thread (before the tap's session closes under it)."""
+        self.stop.set()
+        self._thread.join(5)
 
     def _run(self) -> None:
         k = 0
@@ -122,7 +128,7 @@ def test_ftsensor_service_publishes_and_takes_pushes(backend: str) -> None:
         check_sensor(tap, backend)
     finally:
         if world is not None:
-            world.stop.set()
+            world.close()
         if tap is not None:
             tap.close()
         assert proc.stop() == 0, proc.text()[-3000:]
@@ -186,7 +192,7 @@ def test_can_fault_marks_the_wrench_faulty_within_one_poll() -> None:
         stop.set()
         thread.join(5)
         if world is not None:
-            world.stop.set()
+            world.close()
         if tap is not None:
             tap.close()
         node.close()
