@@ -203,3 +203,22 @@ def child_pids(up: Proc) -> dict[str, int]:
         if m:
             out[m.group(1)] = int(m.group(2))
     return out
+
+
+@contextlib.contextmanager
+def realtime_threads(priority: int) -> Iterator[bool]:
+    """Run every current thread of this (test) process under SCHED_FIFO while inside (root only; yields whether
+    it applied): a timing measurement taken in Zenoh callback threads is then not hostage to the machine's other
+    load. Restores normal scheduling on exit."""
+    from services.runtime.service import set_realtime
+
+    applied = os.geteuid() == 0 and not set_realtime(priority)
+    try:
+        yield applied
+    finally:
+        if applied:
+            for tid in (int(t) for t in os.listdir("/proc/self/task")):
+                try:
+                    os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+                except OSError:  # a thread that ended meanwhile
+                    pass

@@ -9,7 +9,6 @@ clock: feeding the recorded wrenches back through the ODS engine must reproduce 
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -30,16 +29,10 @@ from services.recorder.writer import RecordingWriter, attachments_for
 from services.runtime.bus import LocalBus
 from services.runtime.clock import SimClock
 from services.runtime.zenoh_bus import ZenohOptions, make_config
+from tests.support import free_port, realtime_threads
 
 ROOT = Path(__file__).resolve().parents[1]
 T0 = 1_800_000_000_000_000_000
-
-
-def free_port() -> int:
-    """A free TCP port on loopback."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _recording(path: Path, n: int = 160) -> None:
@@ -73,10 +66,14 @@ def _run_replay(path: Path, speed: float) -> tuple[list[tuple[str, bytes, int]],
             got.append((str(s.key_expr), s.payload.to_bytes(), time.perf_counter_ns()))
 
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    with zenoh.open(make_config(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)))) as session:
+    # Replayer and receiver under SCHED_FIFO where permitted (CI runs as root): the timing measured is then the
+    # replay's, not the 2-core machine's other load (unprivileged: normal scheduling, the same assertions).
+    rt = ["--rt-priority", "20"] if os.geteuid() == 0 else []
+    with zenoh.open(make_config(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)))) as session, \
+            realtime_threads(20):
         sub = session.declare_subscriber("emu/**", on_sample)
         proc = subprocess.Popen([sys.executable, "-m", "services.cli", "replay", str(path), "--speed", str(speed),
-                                 "--connect", f"tcp/127.0.0.1:{port}", "--start-delay", "1.0"],
+                                 "--connect", f"tcp/127.0.0.1:{port}", "--start-delay", "1.0", *rt],
                                 cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
             out, err = proc.communicate(timeout=120)

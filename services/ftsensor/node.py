@@ -253,14 +253,6 @@ class FtSensorNode(Node):
         )
         self._has_pushes = bool(self.sat.push)  # no pushes: their mean wrench is zero, skip it
         self._own_robot = bus.latest(keys.robot_state(self.robot_id), RobotState)
-        self._own_sat = bus.latest(keys.sat_state(self.sat.id), SatelliteState)
-        # the other mockups, at their robots' actual TCP poses (pose_source = "actual")
-        self._others: list[tuple[tuple[float, ...], Latest[RobotState], Pose3]] = [
-            (tuple(np.asarray(s.size_m, float).reshape(3).tolist()), bus.latest(keys.robot_state(s.robot), RobotState),
-             pose_of_se3(lab.lab_T_base(s.robot)))
-            for s in scenario.satellite
-            if s.id != self.sat.id and s.robot
-        ]
         # pose_source = "ods": the contact is a function of the ODS states (emulated_contact.py), identical in
         # both sensors of a pair; "actual": the SimSensor's own contact at the robots' actual TCP poses.
         self._state_contact: StateContact | None = None
@@ -276,6 +268,18 @@ class FtSensorNode(Node):
                                                    lead_s=tick_s, hold_s=tick_s)
                 self._contact_own = bus.inbox(keys.sat_state(self.sat.id), SatelliteState, maxlen=64)
                 self._contact_other = bus.inbox(keys.sat_state(other_sat.id), SatelliteState, maxlen=64)
+        # the own satellite's newest state (scenario time): the contact inbox's subscription serves it too
+        self._own_sat: Latest[SatelliteState] | Inbox[SatelliteState] = (
+            self._contact_own if self._contact_own is not None
+            else bus.latest(keys.sat_state(self.sat.id), SatelliteState)
+        )
+        # the other mockups, at their robots' actual TCP poses (pose_source = "actual" only: subscribed only then)
+        self._others: list[tuple[tuple[float, ...], Latest[RobotState], Pose3]] = [
+            (tuple(np.asarray(s.size_m, float).reshape(3).tolist()), bus.latest(keys.robot_state(s.robot), RobotState),
+             pose_of_se3(lab.lab_T_base(s.robot)))
+            for s in scenario.satellite
+            if s.id != self.sat.id and s.robot and self._state_contact is None
+        ]
         pr = self.cfg.processing
         self._deadband_f, self._deadband_t = pr.deadband_force_n, pr.deadband_torque_nm
         self._pub_raw = bus.publisher(keys.ft_raw(sensor_id))
@@ -319,7 +323,7 @@ class FtSensorNode(Node):
         return SensorCommandReply(ok=True, message=self.fault or "ok", faulty=bool(self.fault), fault=self.fault)
 
     # ---- the cycle --------------------------------------------------------------------------------------------
-    def _fresh(self, latest: Latest, now_ns: int) -> object | None:
+    def _fresh(self, latest: Latest | Inbox, now_ns: int) -> object | None:  # type: ignore[type-arg]
         rec = latest.get()
         if rec is None or now_ns - rec.recv_ns > ROBOT_STATE_TIMEOUT_S * 1e9:
             return None

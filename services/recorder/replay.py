@@ -269,6 +269,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--resimulate", action="store_true",
                    help="feed the recorded wrenches through the ODS engine and compare trajectories (no Zenoh)")
     p.add_argument("--scenario", default="", help="scenario for --resimulate (default: the attached one)")
+    p.add_argument("--rt-priority", type=int, default=0, metavar="1-99",
+                   help="replay with SCHED_FIFO at this priority: original timing on a loaded machine (root)")
     add_zenoh_args(p)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
@@ -304,6 +306,11 @@ def main(argv: list[str] | None = None) -> int:
                   "states would move their robots (use --force, or a different --key-prefix on the live system)",
                   file=sys.stderr)
             return 2
+        from services.runtime.service import set_realtime
+
+        problem = set_realtime(args.rt_priority)  # after the session opened: its threads are included
+        if problem:
+            print(f"orbitemu replay: {problem}", file=sys.stderr)
         stats = replay(args.recording, session, speed=args.speed, include=args.include, exclude=args.exclude,
                        with_estop=args.with_estop, restamp=args.restamp, start_delay_s=args.start_delay)
     except (OSError, ValueError) as err:

@@ -127,6 +127,11 @@ class Inbox(Generic[T]):
         if self.notify is not None:
             self.notify.set()
 
+    def get(self) -> Received[T] | None:
+        """The newest message ever received (drained or not), like `Latest.get`: one subscription can serve
+        both a FIFO consumer and a latest-value reader."""
+        return self.last
+
     def drain(self) -> list[Received[T]]:
         """Every message received since the last drain, oldest first."""
         with self._lock:
