@@ -6,7 +6,8 @@
    the page loads, the 3D canvas renders (screenshot `artifacts/dashboard.png`, pixel variance checked), clicking
    Start makes both satellites move (seen by a Zenoh subscriber here), moving the P slider changes the
    controller's gain (read back through the gains queryable), the e-stop button holds both robots within 0.5 s
-   (RobotState mode "holding", hold_reason "estop"), and killing a sensor service turns its health row red.
+   (RobotState mode "holding", hold_reason "estop"), "Release e-stop" lifts the latch and both robots resume
+   tracking, and killing a sensor service turns its health row red.
 
 Synchronisation is on process output, liveliness, replies and published state; every wait is bounded and every
 child process is killed in a `finally`. Chromium's software renderer is slow on a loaded CI box, hence the
@@ -381,6 +382,20 @@ def test_live_scenario_start_gains_estop_and_health() -> None:
             assert elapsed <= ESTOP_HOLD_S, (
                 f"robots held {elapsed:.3f} s after the click (allowed {ESTOP_HOLD_S}); click dispatch "
                 f"{t_clicked - t_click:.3f} s, e-stop on the bus after {on_bus:.3f} s")
+
+            # Release: the latched e-stop is lifted and both robots resume tracking their satellites.
+            t_release = time.monotonic()
+            page.get_by_role("button", name="Release e-stop").click()
+
+            def both_tracking() -> float | None:
+                states = {m.robot_id: m for m in obs.robots_since(t_release)}
+                if all(r in states and states[r].mode == "tracking" for r in ("robot_1", "robot_2")):
+                    return time.monotonic() - t_release
+                return None
+
+            resumed = wait_for(both_tracking, STATE_S, "both robots to resume tracking after the release")
+            print(f"release: both robots tracking {resumed:.3f} s after the click")
+            page.get_by_text("released (dashboard)").wait_for(timeout=STATE_S * 1000)
 
             # Kill one service: its row turns red ("gone").
             victim = next(p for p in up_children if "ftsensor" in cmdline(p) and "ft_2" in cmdline(p))
