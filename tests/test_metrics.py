@@ -127,10 +127,13 @@ def test_hold_spans_and_reasons() -> None:
 def test_loop_overruns_and_latency() -> None:
     """Truth: the last counters of the status series; latency stats of a constant 4 ms."""
     s = mt.StatusSeries(np.array([0.0, 0.5, 1.0]), np.array([250, 500, 750]), np.array([0, 2, 3]),
-                        np.array([0.001, 0.004, 0.002]))
+                        np.array([0.001, 0.004, 0.002]), np.array([0, 1, 1]))
     lm = mt.loop_metrics("ods/ods", s)
-    assert (lm.cycles, lm.overruns, lm.max_lateness_s) == (750, 3, 0.004)
+    assert (lm.cycles, lm.overruns, lm.max_lateness_s, lm.deadline_misses) == (750, 3, 0.004, 1)
     assert lm.overrun_fraction == pytest.approx(3 / 750)
+    assert lm.deadline_miss_fraction == pytest.approx(1 / 750)
+    old = mt.StatusSeries(s.t_s, s.cycles, s.overruns, s.max_lateness_s)  # a recording without the counter
+    assert mt.loop_metrics("ods/ods", old).deadline_misses == 0
     ts = np.linspace(0, 1, 11)
     sat = mt.SatSeries(ts, np.zeros((11, 3)), np.zeros((11, 3)))
     r = _robot(ts, np.zeros((11, 3)), np.zeros((11, 3)))

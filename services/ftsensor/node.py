@@ -463,7 +463,9 @@ class FtSensorNode(Node):
         if self.processor.taring:
             fault = fault or "taring"
         if fault and fault != self._last_fault_logged and fault != "taring":
-            log.warning("wrench marked faulty", extra={"sensor": self.ident, "fault": fault})
+            # before the controller's first state arrived this is start-up, not a fault worth a warning
+            (log.warning if self._own_robot.count else log.info)(
+                "wrench marked faulty", extra={"sensor": self.ident, "fault": fault})
         if not fault and self._last_fault_logged and self._last_fault_logged != "taring":
             log.info("sensor healthy again", extra={"sensor": self.ident})
         self._last_fault_logged = fault

@@ -94,6 +94,7 @@ class StatusSeries:
     cycles: np.ndarray
     overruns: np.ndarray
     max_lateness_s: np.ndarray
+    deadline_misses: np.ndarray | None = None  # None: a recording made before they were published
 
 
 @dataclass
@@ -201,13 +202,15 @@ class HoldSpan:
 
 @dataclass(frozen=True)
 class LoopMetrics:
-    """A service's fixed-rate loop: last cycle and overrun counts, worst lateness [s]."""
+    """A service's fixed-rate loop: last cycle, overrun (late start) and deadline-miss counts, worst lateness [s]."""
 
     key: str
     cycles: int
     overruns: int
     overrun_fraction: float
     max_lateness_s: float
+    deadline_misses: int = 0
+    deadline_miss_fraction: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -482,8 +485,10 @@ def loop_metrics(key: str, s: StatusSeries) -> LoopMetrics:
     order = np.argsort(np.asarray(s.t_s, dtype=float), kind="stable")
     cycles = int(np.asarray(s.cycles)[order][-1])
     overruns = int(np.asarray(s.overruns)[order][-1])
+    misses = int(np.asarray(s.deadline_misses)[order][-1]) if s.deadline_misses is not None else 0
     return LoopMetrics(key, cycles, overruns, overruns / cycles if cycles else 0.0,
-                       float(np.max(np.asarray(s.max_lateness_s, dtype=float))))
+                       float(np.max(np.asarray(s.max_lateness_s, dtype=float))), misses,
+                       misses / cycles if cycles else 0.0)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -579,6 +584,7 @@ def inputs_from_messages(
             cycles=np.array([x.cycles for x in ss], dtype=np.int64),
             overruns=np.array([x.overruns for x in ss], dtype=np.int64),
             max_lateness_s=np.array([x.max_lateness_s for x in ss], dtype=float),
+            deadline_misses=np.array([x.deadline_misses for x in ss], dtype=np.int64),
         )
     out.stamp_delays_s = {k: np.array(v, dtype=float) * 1e-9 for k, v in delays.items()}
     return out
@@ -632,7 +638,9 @@ def compute_metrics(
     out.impacts.sort(key=lambda i: (i.t_start_s, i.sat_id))
     out.collisions = pair_collisions(out.impacts, inputs.satellites, inputs.expected_restitution, margin_s)
     for key, s in sorted(inputs.statuses.items()):
-        out.loops.append(loop_metrics(key, s))
+        lm = loop_metrics(key, s)
+        if lm.cycles:  # a status without a live loop behind it (a simulated run's services) has nothing to say
+            out.loops.append(lm)
     for key, d in sorted(inputs.stamp_delays_s.items()):
         out.stamp_delay[key] = LatencyStats.of(d)
     return out
