@@ -734,6 +734,8 @@ class HealthTracker:
                 parts.append(f"{s.loop_hz:.0f} Hz")
             if s.overruns and not (service == "controller" and p.robot is not None):  # the robot state has them
                 parts.append(f"overruns {s.overruns}")
+            if s.deadline_misses:
+                parts.append(f"deadline misses {s.deadline_misses} of {s.cycles}")
             if s.max_lateness_s:
                 parts.append(f"max late {s.max_lateness_s * 1e3:.1f} ms")
             for k in ("cpu_percent", "render_hz"):

@@ -365,7 +365,8 @@ def test_forces_series_and_satellite_without_robot() -> None:
 
 def status(service: str, ident: str, state: str = "running") -> ServiceStatus:
     """A ServiceStatus."""
-    return ServiceStatus(Time.from_s(0.0), service, ident, state, loop_hz=500.0, overruns=2, max_lateness_s=0.003)
+    return ServiceStatus(Time.from_s(0.0), service, ident, state, loop_hz=500.0, cycles=1000, overruns=2,
+                         max_lateness_s=0.003, deadline_misses=1)
 
 
 def test_health_states_missing_alive_stale_gone(collision) -> None:
@@ -411,6 +412,7 @@ def test_health_unexpected_peers_status_and_sensor_faults(collision) -> None:
     assert list(rows)[-1] == "supervisor/up" and not rows["supervisor/up"].expected
     assert "recorder/recorder" not in rows
     assert rows["ods/ods"].summary.startswith("paused") and "overruns 2" in rows["ods/ods"].summary
+    assert "deadline misses 1 of 1000" in rows["ods/ods"].summary
     assert "saturated" in rows["ftsensor/ft_1"].summary and "fault: timeout" in rows["ftsensor/ft_1"].summary
     assert "raw fault (overload)" in rows["ftsensor/ft_1"].summary
     h.set_expected([("ods", "ods")])
