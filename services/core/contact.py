@@ -559,8 +559,8 @@ class ContactModel:
         contact: Contact | None = None
         for i in range(N):
             s = (i + 0.5) * h
-            Ra_s, pa_s = _extrapolate_f(Ra, pa, va, wa, s)
-            Rb_s, pb_s = _extrapolate_f(Rb, pb, vb, wb, s)
+            Ra_s, pa_s = extrapolate_pose(Ra, pa, va, wa, s)
+            Rb_s, pb_s = extrapolate_pose(Rb, pb, vb, wb, s)
             hit = _sat(Ra_s, pa_s, ha, Rb_s, pb_s, hb)
             if hit is None:
                 contact = None
@@ -627,9 +627,10 @@ def _se3(R: tuple[float, ...], p: tuple[float, float, float]) -> pin.SE3:
     return pin.SE3(np.array(R).reshape(3, 3), np.array(p))
 
 
-def _extrapolate_f(R: tuple[float, ...], p: tuple[float, float, float], v: tuple[float, float, float],
-                   w: tuple[float, float, float], s: float) -> tuple[tuple[float, ...], tuple[float, float, float]]:
-    """`_extrapolate` on plain floats."""
+def extrapolate_pose(R: tuple[float, ...], p: tuple[float, float, float], v: tuple[float, float, float],
+                     w: tuple[float, float, float], s: float) -> tuple[tuple[float, ...], tuple[float, float, float]]:
+    """Pose (row-major rotation 9-tuple, position) after s seconds at constant COM velocity v and world-axes
+    angular velocity w: (exp3(w·s) R, p + v·s) in plain floats (`_extrapolate` of an SE3)."""
     if s == 0.0:
         return R, p
     p_s = (p[0] + v[0] * s, p[1] + v[1] * s, p[2] + v[2] * s)

@@ -21,33 +21,41 @@ import math
 import numpy as np
 import pinocchio as pin
 
-from services.core.contact import ContactModel, ContactParams
-from services.interfaces.convert import pose_se3, vec
+from services.core.contact import ContactModel, ContactParams, extrapolate_pose
+from services.core.frames import Pose3, Vec3, mat_vec, pose_mul, pose_of_se3, quat_rotation
 from services.interfaces.messages import SatelliteState
 
 _ZERO = np.zeros(3)
 _ZERO.flags.writeable = False
 
 
-def _predicted(lab_T_R: pin.SE3, st: SatelliteState, lead_s: float) -> tuple[pin.SE3, np.ndarray, np.ndarray]:
-    """COM pose and twist (lab axes) of a satellite, predicted `lead_s` ahead at constant twist."""
-    R = lab_T_R.rotation
-    v, w = R @ vec(st.twist.linear), R @ vec(st.twist.angular)
-    T = lab_T_R * pose_se3(st.pose)
-    return pin.SE3(pin.exp3(w * lead_s) @ T.rotation, T.translation + v * lead_s), v, w
+def _predicted(lab_T_R: Pose3, st: SatelliteState, lead_s: float) -> tuple[Pose3, Vec3, Vec3]:
+    """COM pose (lab frame) and twist (lab axes) of a satellite, predicted `lead_s` ahead at constant twist;
+    plain floats (the numbers of `lab_T_R * pose_se3(st.pose)`, `exp3(ω·lead) R`, `p + v·lead`)."""
+    R_lab = lab_T_R[0]
+    lin, ang, q, p = st.twist.linear, st.twist.angular, st.pose.orientation, st.pose.position
+    v = mat_vec(R_lab, (lin.x, lin.y, lin.z))
+    w = mat_vec(R_lab, (ang.x, ang.y, ang.z))
+    R, t = pose_mul(lab_T_R, (quat_rotation(q.x, q.y, q.z, q.w), (p.x, p.y, p.z)))
+    R_s, t_s = extrapolate_pose(R, t, v, w, lead_s)
+    return (R_s, t_s), v, w  # type: ignore[return-value]
 
 
-def _face_gap(Ta: pin.SE3, ha: np.ndarray, Tb: pin.SE3, hb: np.ndarray) -> float:
+def _face_gap(Pa: Pose3, ha: Vec3, Pb: Pose3, hb: Vec3) -> float:
     """Largest separation of two oriented boxes along their 6 face normals [m] (≤ 0 when overlapping on all):
-    a lower bound of their distance, enough to know that contact is near."""
-    d = Tb.translation - Ta.translation
-    A, B = Ta.rotation, Tb.rotation
-    best = -np.inf
-    for axis in (*A.T, *B.T):
-        ra = float(np.abs(A.T @ axis) @ ha)
-        rb = float(np.abs(B.T @ axis) @ hb)
-        best = max(best, abs(float(d @ axis)) - ra - rb)
-    return float(best)
+    a lower bound of their distance, enough to know that contact is near. Plain floats, row-major rotations."""
+    (A, pa), (B, pb) = Pa, Pb
+    d0, d1, d2 = pb[0] - pa[0], pb[1] - pa[1], pb[2] - pa[2]
+    best = -math.inf
+    for M in (A, B):
+        for c in range(3):
+            u0, u1, u2 = M[c], M[3 + c], M[6 + c]  # column c: a face normal
+            ra = (abs(A[0] * u0 + A[3] * u1 + A[6] * u2) * ha[0] + abs(A[1] * u0 + A[4] * u1 + A[7] * u2) * ha[1]
+                  + abs(A[2] * u0 + A[5] * u1 + A[8] * u2) * ha[2])
+            rb = (abs(B[0] * u0 + B[3] * u1 + B[6] * u2) * hb[0] + abs(B[1] * u0 + B[4] * u1 + B[7] * u2) * hb[1]
+                  + abs(B[2] * u0 + B[5] * u1 + B[8] * u2) * hb[2])
+            best = max(best, abs(d0 * u0 + d1 * u1 + d2 * u2) - ra - rb)
+    return best
 
 
 class StateContact:
@@ -74,8 +82,11 @@ class StateContact:
         self.own_is_a = own_id < other_id
         sizes = (own_size_m, other_size_m) if self.own_is_a else (other_size_m, own_size_m)
         self.model = ContactModel(np.asarray(sizes[0], float), np.asarray(sizes[1], float), params)
-        self._half = (0.5 * np.asarray(sizes[0], float), 0.5 * np.asarray(sizes[1], float))
-        self._radii = float(np.linalg.norm(self._half[0]) + np.linalg.norm(self._half[1]))
+        half = (0.5 * np.asarray(sizes[0], float), 0.5 * np.asarray(sizes[1], float))
+        self._half: tuple[Vec3, Vec3] = (tuple(half[0].tolist()), tuple(half[1].tolist()))  # type: ignore[assignment]
+        self._radii = float(np.linalg.norm(half[0]) + np.linalg.norm(half[1]))
+        self._lab_src: pin.SE3 | None = None
+        self._lab: Pose3 | None = None
         #: near or in contact at the last stepped pair
         self.engaged = False
         self.lead_s, self.hold_s = lead_s, hold_s
@@ -141,14 +152,17 @@ class StateContact:
         duration = t - t_prev if t_prev is not None else self.hold_s
         start = t + self.lead_s - duration
         a, b = (own, other) if self.own_is_a else (other, own)
-        Ta, va, wa = _predicted(lab_T_R, a, start - t)
-        Tb, vb, wb = _predicted(lab_T_R, b, start - t)
-        cw = self.model.step(Ta, (va, wa), Tb, (vb, wb), duration)
+        if lab_T_R is not self._lab_src or self._lab is None:
+            self._lab_src, self._lab = lab_T_R, pose_of_se3(lab_T_R)
+        Pa, va, wa = _predicted(self._lab, a, start - t)
+        Pb, vb, wb = _predicted(self._lab, b, start - t)
+        cw = self.model.step_floats(Pa, (va, wa), Pb, (vb, wb), duration)  # type: ignore[arg-type]
         f, tq = (cw.force_a, cw.torque_a) if self.own_is_a else (cw.force_b, cw.torque_b)
         self.force_lab, self.torque_lab = np.asarray(f, float), np.asarray(tq, float)
         self.apply_from_s, self.apply_for_s = start, duration
-        gap = _face_gap(Ta, self._half[0], Tb, self._half[1])
-        closing = float(np.linalg.norm(va - vb))
+        gap = _face_gap(Pa, self._half[0], Pb, self._half[1])
+        ux, uy, uz = va[0] - vb[0], va[1] - vb[1], va[2] - vb[2]
+        closing = math.sqrt(ux * ux + uy * uy + uz * uz)
         self.engaged = bool(cw.contact is not None or self.force_lab.any()
                             or gap < closing * self.ENGAGE_HORIZON_S + self.ENGAGE_MARGIN_M)
         self.updates += 1
