@@ -16,11 +16,14 @@ Integrator (`AttitudePropagator`): classical RK4 at a fixed step on the state [q
 three rows of ℂ (ĝ = along-track in body axes) ride along as auxiliary states (ṙ = r̂ × ω_rel). That makes
 the right-hand side a fixed bilinear form, evaluated for all N satellites with one gather–multiply–reduce
 (allocation-free, bit-for-bit independent of N). After every step q is renormalised and the rows of ℂ are
-recomputed from q, so q is the one source of truth. The readable reference form is `attitude_rhs`.
+recomputed from q, so q is the one source of truth. The readable reference form is `attitude_rhs`. The step
+runs compiled (numba: one call instead of ≈ 40 small numpy operations per step; the same operations in the
+same order).
 """
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 # ------------------------------------------------------------------ plain vectorised helpers
@@ -200,8 +203,8 @@ def _matrix_terms() -> list[list[tuple[int, int, float]]]:
 class _BilinearKernel:
     """out[i, n] = Σₜ c[t,i,n] · src[a[t,i], n] · src[b[t,i], n]: fixed term order, preallocated.
 
-    Component-major buffers (src (width, N), out (n_out, N)) keep every numpy call on contiguous memory;
-    the sum over terms runs in the same order for every satellite, so results do not depend on N.
+    Component-major buffers (src (width, N), out (n_out, N)) in flat index arrays; the sum over terms runs in
+    the same order for every satellite, so results do not depend on N.
     """
 
     def __init__(self, per_sat_terms: list[list[list[tuple[int, int, float]]]], n_terms: int) -> None:
@@ -217,16 +220,58 @@ class _BilinearKernel:
         self.a = (a * n + sats).reshape(-1)
         self.b = (b * n + sats).reshape(-1)
         self.c = c.reshape(-1)
-        self.ta = np.empty(self.c.size)
-        self.tb = np.empty(self.c.size)
-        self.ta3 = self.ta.reshape(n_terms, n_out, n)
+        self.size = n_out * n
 
     def apply(self, src_flat: np.ndarray, out: np.ndarray) -> None:
-        src_flat.take(self.a, out=self.ta, mode="wrap")
-        src_flat.take(self.b, out=self.tb, mode="wrap")
-        np.multiply(self.ta, self.tb, out=self.ta)
-        np.multiply(self.ta, self.c, out=self.ta)
-        np.add.reduce(self.ta3, axis=0, out=out)
+        """Evaluate into `out` (n_out, N) (contiguous)."""
+        _bilinear(src_flat, self.a, self.b, self.c, out.reshape(-1))
+
+
+_jit = numba.njit(cache=True, error_model="numpy")
+
+
+@_jit
+def _bilinear(src, a, b, c, out):  # type: ignore[no-untyped-def]
+    """out[j] = Σₜ (src[a[t·m+j]] · src[b[t·m+j]]) · c[t·m+j], t ascending (m = out.size)."""
+    m = out.shape[0]
+    nt = c.shape[0] // m
+    for j in range(m):
+        acc = (src[a[j]] * src[b[j]]) * c[j]
+        for t in range(1, nt):
+            i = t * m + j
+            acc = acc + (src[a[i]] * src[b[i]]) * c[i]
+        out[j] = acc
+
+
+@_jit
+def _renormalise(s_flat, n, q_off, ma, mb, mc, c_out):  # type: ignore[no-untyped-def]
+    """q ← q/|q| for every satellite, then the rows of ℂ from q (into `c_out`, a view of the state)."""
+    for k in range(n):
+        q0, q1, q2, q3 = (s_flat[q_off + k], s_flat[q_off + n + k], s_flat[q_off + 2 * n + k],
+                          s_flat[q_off + 3 * n + k])
+        norm = np.sqrt(((q0 * q0 + q1 * q1) + q2 * q2) + q3 * q3)
+        s_flat[q_off + k] = q0 / norm
+        s_flat[q_off + n + k] = q1 / norm
+        s_flat[q_off + 2 * n + k] = q2 / norm
+        s_flat[q_off + 3 * n + k] = q3 / norm
+    _bilinear(s_flat, ma, mb, mc, c_out)
+
+
+@_jit
+def _rk4(s_flat, u_flat, m, k, h, w, ra, rb, rc):  # type: ignore[no-untyped-def]
+    """One classical RK4 step of the first m entries (the state) of s_flat; u_flat is the stage point (its
+    inputs already set); k (4, m) the stage derivatives; w the four weights h/6, h/3, h/3, h/6."""
+    for j in range(m):
+        u_flat[j] = s_flat[j]
+    _bilinear(u_flat, ra, rb, rc, k[0])
+    for st in range(1, 4):
+        f = h if st == 3 else 0.5 * h
+        for j in range(m):
+            u_flat[j] = s_flat[j] + k[st - 1, j] * f
+        _bilinear(u_flat, ra, rb, rc, k[st])
+    w0, w1, w2, w3 = w[0], w[1], w[2], w[3]
+    for j in range(m):
+        s_flat[j] = s_flat[j] + (((k[0, j] * w0 + k[1, j] * w1) + k[2, j] * w2) + k[3, j] * w3)
 
 
 class AttitudePropagator:
@@ -261,17 +306,15 @@ class AttitudePropagator:
         self._s[_ONE] = 1.0
         self._u[_ONE] = 1.0
         self._s_flat, self._u_flat = self._s.reshape(-1), self._u.reshape(-1)
-        self._s_state, self._u_state = self._s[:_STATE], self._u[:_STATE]
         self._u_tb, self._u_tr = self._u[_TB : _TB + 3], self._u[_TR : _TR + 3]
-        self._s_q, self._s_c = self._s[_Q : _Q + 4], self._s[_R : _H + 3]
-        self._k = np.empty((4, _STATE, n))
-        self._kw = np.empty((4, _STATE, n))
-        self._tmp = np.empty((_STATE, n))
-        self._qsq = np.empty((4, n))
-        self._norm = np.empty((1, n))
+        self._k = np.empty((4, _STATE * n))
         h = self.step_s
-        self._weights = np.array([h / 6.0, h / 3.0, h / 3.0, h / 6.0])[:, None, None]
-        self._stages = ((1, 0.5 * h), (2, 0.5 * h), (3, h))
+        self._weights = np.array([h / 6.0, h / 3.0, h / 3.0, h / 6.0])
+        self._c_flat = self._s_flat[_R * n : (_H + 3) * n]  # the rows of ℂ, a view of the state
+        # compile (or load from numba's cache) now, on scratch copies, not in the first step of a live loop
+        r = self._rhs
+        _rk4(self._s_flat.copy(), self._u_flat.copy(), _STATE * n, self._k.copy(), self.step_s, self._weights,
+             r.a, r.b, r.c)
 
     def reset(self, q_R_body: np.ndarray, omega_inertial: np.ndarray) -> None:
         """Set the state: q_R_body (N, 4) xyzw (normalised here), ω (N, 3) [rad/s] inertial, body axes."""
@@ -300,28 +343,14 @@ class AttitudePropagator:
 
     def _advance(self) -> None:
         """One classical RK4 step with the inputs already in the stage buffer."""
-        k, u_state, s_state, tmp, rhs, u_flat = (
-            self._k, self._u_state, self._s_state, self._tmp, self._rhs, self._u_flat
-        )
-        np.copyto(u_state, s_state)
-        rhs.apply(u_flat, k[0])
-        for stage, factor in self._stages:
-            np.multiply(k[stage - 1], factor, out=tmp)
-            np.add(s_state, tmp, out=u_state)
-            rhs.apply(u_flat, k[stage])
-        np.multiply(k, self._weights, out=self._kw)
-        np.add.reduce(self._kw, axis=0, out=tmp)
-        np.add(s_state, tmp, out=s_state)
+        r = self._rhs
+        _rk4(self._s_flat, self._u_flat, _STATE * self.n, self._k, self.step_s, self._weights, r.a, r.b, r.c)
         self._sync_matrix()
 
     def _sync_matrix(self) -> None:
         """Renormalise q and recompute the rows of ℂ from it (q is the source of truth)."""
-        q = self._s_q
-        np.multiply(q, q, out=self._qsq)
-        np.add.reduce(self._qsq, axis=0, out=self._norm[0])
-        np.sqrt(self._norm, out=self._norm)
-        np.divide(q, self._norm, out=q)
-        self._mat.apply(self._s_flat, self._s_c)
+        m = self._mat
+        _renormalise(self._s_flat, self.n, _Q * self.n, m.a, m.b, m.c, self._c_flat)
 
     @property
     def quaternion_xyzw(self) -> np.ndarray:
@@ -342,3 +371,8 @@ class AttitudePropagator:
     def relative_rate_body(self) -> np.ndarray:
         """ω_rel = ω − Ω ĥ (N, 3) [rad/s]: body rate relative to R, body axes."""
         return (self._s[_W : _W + 3] - self.omega * self._s[_H : _H + 3]).T.copy()
+
+
+def warm_cache() -> None:
+    """Compile the integrator's kernels into numba's on-disk cache (scripts/bootstrap calls it once)."""
+    AttitudePropagator(np.ones((1, 3)), 1e-3, 1e-3).step()
