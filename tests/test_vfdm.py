@@ -239,3 +239,33 @@ def test_pure_core_imports_only_stdlib_numpy_pinocchio() -> None:
                 assert top in allowed or top in sys.stdlib_module_names, (name, mod)
                 if top == "services":
                     assert mod.startswith("services.core"), (name, mod)
+
+
+def test_limiter_float_path_equals_the_array_form(robot) -> None:
+    """The limiter's plain-float fast path is the array form bit for bit (its docstring's claim), over random
+    set-point streams that hit the speed, braking, acceleration and position limits and the resynchronisation."""
+    from services.core.ik import JointLimiter
+
+    rng = np.random.default_rng(7)
+    fast, ref = JointLimiter(robot.limits), JointLimiter(robot.limits)
+    q = np.array([0.3, -1.2, 1.5, -1.8, -1.5, 0.2])
+    fast.reset(q)
+    ref.reset(q)
+    paths = {"fast": 0, "limited": 0}
+    for k in range(3000):
+        scale = rng.choice([1e-4, 1e-2, 0.3])  # within limits, speed/acceleration-limited, position/resync
+        q_raw = q + rng.normal(size=6) * scale
+        d = rng.normal(size=6) * scale if k % 3 else None
+        q_meas = q + rng.normal(size=6) * (1e-4 if k % 50 else 0.5)
+        a = fast._apply_floats(q_meas, q_raw, 0.002, d)
+        assert a is not None
+        b = ref._apply_arrays(q_meas, q_raw, 0.002, d)
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])
+        assert a[2] == b[2]
+        np.testing.assert_array_equal(fast.q_prev, ref.q_prev)
+        np.testing.assert_array_equal(fast.dq_prev, ref.dq_prev)
+        paths["fast"] += 1
+        paths["limited"] += int(a[2])
+        q = a[0]
+    assert paths["limited"] > 300  # the limits were exercised, not only the pass-through
