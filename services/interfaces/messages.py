@@ -249,7 +249,7 @@ class ServiceStatus(msgspec.Struct, frozen=True):
     overruns: int = 0
     max_lateness_s: float = 0.0
     details: dict[str, float | int | str | bool] = msgspec.field(default_factory=dict)
-    #: Periods of the loop's grid without a completed tick (tick ended after the period's end, or skipped).
+    #: Cycles not completed within one period of their slot (the next was due first), skipped slots included.
     deadline_misses: int = 0
 
 

@@ -24,8 +24,9 @@ from dataclasses import dataclass, field
 
 @dataclass
 class LoopStats:
-    """What the loop measured: cycles run, overruns (late starts), skipped slots, deadline misses (periods without
-    a completed tick), ticks started by data before their slot, lateness and tick cost."""
+    """What the loop measured: cycles run, overruns (late starts), skipped slots, deadline misses (cycles not done
+    within one period of their slot, skipped slots included), ticks started by data before their slot, lateness
+    and tick cost."""
 
     rate_hz: float
     cycles: int = 0
