@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import os
 import subprocess
 import sys
 import threading
@@ -252,3 +253,27 @@ def test_zenoh_publisher_skips_encoding_while_nobody_subscribes() -> None:
         if b is not None:
             b.close()
         a.close()
+
+
+def test_realtime_puts_every_thread_under_fifo_and_locks_memory() -> None:
+    """In a child process (the test process must not be locked): after set_realtime every thread, one started
+    before included, runs SCHED_FIFO at the priority and the memory is locked (VmLck > 0). Root only; without
+    the privilege the call reports why instead of raising."""
+    code = (
+        "import os, threading, time\n"
+        "from services.runtime.service import set_realtime\n"
+        "t = threading.Thread(target=time.sleep, args=(2,), daemon=True); t.start()\n"
+        "problem = set_realtime(7)\n"
+        "pols = {int(x): (os.sched_getscheduler(int(x)), os.sched_getparam(int(x)).sched_priority)\n"
+        "        for x in os.listdir('/proc/self/task')}\n"
+        "lck = [l for l in open('/proc/self/status') if l.startswith('VmLck')][0].split()[1]\n"
+        "print(repr(problem), len(pols), all(p == (os.SCHED_FIFO, 7) for p in pols.values()), int(lck) > 0)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert out.returncode == 0, out.stderr
+    problem, threads, all_fifo, locked = out.stdout.split()
+    if os.geteuid() != 0:
+        assert problem != "''"  # says why (no permission), does not raise
+        return
+    assert problem == "''" and int(threads) >= 2 and all_fifo == "True" and locked == "True", out.stdout

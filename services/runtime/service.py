@@ -8,6 +8,7 @@ fixed-rate loop (queries served and status published on the same thread), and st
 from __future__ import annotations
 
 import argparse
+import ctypes
 import gc
 import json
 import logging
@@ -204,7 +205,8 @@ def base_parser(prog: str, description: str, needs_id: bool) -> argparse.Argumen
     p.add_argument("--log-level", default="", help="debug, info, warning, error (default info)")
     p.add_argument("--log-format", default="", choices=["", "logfmt", "json"], help="log line format")
     p.add_argument("--rt-priority", type=int, default=0, metavar="1-99",
-                   help="run the loop with SCHED_FIFO at this priority (needs root or CAP_SYS_NICE; 0 = off)")
+                   help="run every thread with SCHED_FIFO at this priority and lock the memory (needs root or "
+                        "CAP_SYS_NICE + CAP_IPC_LOCK; 0 = off)")
     p.add_argument("--time-driven", action="store_true",
                    help="tick only at the fixed phase of the time grid, never early on arriving data")
     add_zenoh_args(p)
@@ -233,6 +235,18 @@ def set_realtime(priority: int) -> str:
             os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
         except OSError:  # a thread that just ended
             pass
+    return lock_memory()
+
+
+def lock_memory() -> str:
+    """mlockall(MCL_CURRENT | MCL_FUTURE): the loop's pages can no longer be reclaimed and faulted back in the
+    middle of a cycle (a real-time loop's classic stall). Returns "" or why it could not be done."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.mlockall(1 | 2) != 0:  # MCL_CURRENT | MCL_FUTURE
+            return f"mlockall failed ({os.strerror(ctypes.get_errno())}); memory stays swappable/reclaimable"
+    except (OSError, AttributeError) as err:
+        return f"mlockall unavailable ({err})"
     return ""
 
 
