@@ -218,14 +218,14 @@ def test_end_effector_frame_option_equivalent_for_isotropic_gains(robot) -> None
 
 
 def test_pure_core_imports_only_stdlib_numpy_pinocchio() -> None:
-    """services/core/{ik,vfdm,ik_baselines}.py import only the standard library, numpy, pinocchio and each other
-    (conventions.md: no zenoh, viser, can, mcap, no I/O) — checked on the source's import statements."""
+    """services/core/{ik,vfdm,ik_baselines}.py import only the standard library, numpy, pinocchio, numba and each
+    other (conventions.md: no zenoh, viser, can, mcap, no I/O) — checked on the source's import statements."""
     import ast
     import sys
     from pathlib import Path
 
     core = Path(__file__).resolve().parents[1] / "services" / "core"
-    allowed = {"numpy", "pinocchio", "services"}
+    allowed = {"numpy", "pinocchio", "numba", "services"}
     for name in ("ik.py", "vfdm.py", "ik_baselines.py"):
         tree = ast.parse((core / name).read_text())
         for node in ast.walk(tree):

@@ -12,6 +12,7 @@ import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field, replace
 
+import numba
 import numpy as np
 import pinocchio as pin
 
@@ -229,6 +230,10 @@ class JointLimiter:
             and np.all(self._q_min < 0.0)
             and np.all(self._q_max > 0.0)
         )
+        if self._fast:  # compile (or load numba's cache) now, not in the first control cycle
+            z = np.zeros(n)
+            _limit_kernel(z, z, z, z, z, True, 0.002, self._v_max, self._a_max, self._q_min, self._q_max, 0.2,
+                          np.empty(n), np.empty(n))
 
     def apply(
         self,
@@ -261,7 +266,7 @@ class JointLimiter:
         dt_s: float,
         distance_to_go: np.ndarray | None,
     ) -> tuple[np.ndarray, np.ndarray, bool] | None:
-        """`apply` in plain floats on the joints: the same elementwise IEEE operations in the same order as
+        """`apply` compiled (`_limit_kernel`): the same elementwise IEEE operations in the same order as
         :meth:`_apply_arrays` (max-reductions are exact), so the same numbers bit for bit. Only for finite float64
         inputs of the limits' shape and dt_s > 0 (else None: the array form handles it, NaN rules included)."""
         n = self._n
@@ -275,51 +280,17 @@ class JointLimiter:
             return None
         if not (dt_s > 0.0 and math.isfinite(dt_s)):
             return None
-        qm, qr, qp, dqp = q_measured.tolist(), q_raw.tolist(), self.q_prev.tolist(), self.dq_prev.tolist()
-        dg = distance_to_go.tolist() if distance_to_go is not None else None
-        if not math.isfinite(sum(qm) + sum(qr) + sum(qp) + sum(dqp) + (sum(dg) if dg is not None else 0.0)):
+        q_cmd, v = np.empty(n), np.empty(n)
+        limited = _limit_kernel(
+            q_measured, q_raw, self.q_prev, self.dq_prev,  # type: ignore[arg-type]
+            distance_to_go if distance_to_go is not None else q_raw, distance_to_go is not None, float(dt_s),
+            self._v_max, self._a_max, self._q_min, self._q_max, float(self.params.resync_threshold_rad), q_cmd, v,
+        )
+        if limited < 0:  # a non-finite intermediate: the array form decides
             return None
-        v_max, a_max, q_min, q_max = self._floats
-        if max([abs(a - b) for a, b in zip(qp, qm, strict=True)]) > self.params.resync_threshold_rad:
-            qp, dqp = qm, [0.0] * n  # reset(q_measured)
-        # q_goal = clip(q_raw); v = (q_goal − q_prev)/dt; speed ratio. (np.maximum / np.minimum: no NaN here, and a
-        # tie is between equal non-zero numbers.)
-        v = [((x if x < hi else hi) if x > lo else lo) - p for x, lo, hi, p in zip(qr, q_min, q_max, qp, strict=True)]
-        v = [x / dt_s for x in v]
-        # A finite ratio means finite terms: no NaN anywhere, so Python's max is numpy's max.
-        ratio = max([abs(x) / m for x, m in zip(v, v_max, strict=True)])
-        if not math.isfinite(ratio):
-            return None
-        if ratio > 1.0:
-            v = [x / ratio for x in v]
-        a_dt = [a * dt_s for a in a_max]
-        if dg is not None:
-            ratio = max([
-                abs(x) / (math.sqrt(2.0 * a * abs(d)) + ad) if x * d > 0.0 else 0.0
-                for x, d, a, ad in zip(v, dg, a_max, a_dt, strict=True)
-            ])
-            if not math.isfinite(ratio):
-                return None
-            if ratio > 1.0:
-                v = [x / ratio for x in v]
-        dv = [x - y for x, y in zip(v, dqp, strict=True)]
-        ratio = max([abs(x) / ad for x, ad in zip(dv, a_dt, strict=True)])
-        if not math.isfinite(ratio):
-            return None
-        if ratio > 1.0:
-            dv = [x / ratio for x in dv]
-        # q_cmd = q_prev + (dq_prev + dv)·dt, kept within [min(q_min, q_prev), max(q_max, q_prev)].
-        q_cmd = [p + (y + d) * dt_s for y, d, p in zip(dqp, dv, qp, strict=True)]
-        q_cmd = [
-            (c if c < (hi if hi > p else p) else (hi if hi > p else p)) if c > (lo if lo < p else p)
-            else (lo if lo < p else p)
-            for c, p, lo, hi in zip(q_cmd, qp, q_min, q_max, strict=True)
-        ]
-        v = [(c - p) / dt_s for c, p in zip(q_cmd, qp, strict=True)]
-        limited = max([abs(c - x) for c, x in zip(q_cmd, qr, strict=True)]) > 1e-9
-        self.q_prev = np.array(q_cmd)
-        self.dq_prev = np.array(v)
-        return np.array(q_cmd), np.array(v), limited
+        self.q_prev = q_cmd
+        self.dq_prev = v
+        return q_cmd.copy(), v.copy(), bool(limited)
 
     def _apply_arrays(
         self,
@@ -363,3 +334,66 @@ class JointLimiter:
         self.q_prev = np.array(q, dtype=float)
         self.dq_prev = np.zeros_like(self.q_prev)
 
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _limit_kernel(qm, qr, qp_in, dqp_in, dg, use_dg, dt, v_max, a_max, q_min, q_max, resync, q_cmd, v):  # type: ignore[no-untyped-def]
+    """`JointLimiter._apply_arrays` for finite inputs, joint by joint in the same operation order (see there);
+    writes q_cmd and v, returns limited (0/1), or −1 if a non-finite value turned up (the caller falls back)."""
+    n = qm.shape[0]
+    total = 0.0
+    for i in range(n):
+        total += qm[i] + qr[i] + qp_in[i] + dqp_in[i] + (dg[i] if use_dg else 0.0)
+    if not math.isfinite(total):
+        return -1
+    worst = 0.0
+    for i in range(n):
+        worst = max(worst, abs(qp_in[i] - qm[i]))
+    reset = worst > resync  # reset(q_measured): from the measured joints at rest
+    qp = np.empty(n)
+    dqp = np.empty(n)
+    for i in range(n):
+        qp[i] = qm[i] if reset else qp_in[i]
+        dqp[i] = 0.0 if reset else dqp_in[i]
+    # q_goal = clip(q_raw); v = (q_goal − q_prev)/dt; scaled to the speed limit
+    ratio = -math.inf
+    for i in range(n):
+        x, lo, hi = qr[i], q_min[i], q_max[i]
+        g = (x if x < hi else hi) if x > lo else lo
+        v[i] = (g - qp[i]) / dt
+        ratio = max(ratio, abs(v[i]) / v_max[i])
+    if not math.isfinite(ratio):
+        return -1
+    if ratio > 1.0:
+        for i in range(n):
+            v[i] = v[i] / ratio
+    if use_dg:  # braking: joints moving towards the goal at most at sqrt(2·a·|d|) + a·dt
+        ratio = -math.inf
+        for i in range(n):
+            r = abs(v[i]) / (math.sqrt(2.0 * a_max[i] * abs(dg[i])) + a_max[i] * dt) if v[i] * dg[i] > 0.0 else 0.0
+            ratio = max(ratio, r)
+        if not math.isfinite(ratio):
+            return -1
+        if ratio > 1.0:
+            for i in range(n):
+                v[i] = v[i] / ratio
+    ratio = -math.inf
+    for i in range(n):
+        ratio = max(ratio, abs(v[i] - dqp[i]) / (a_max[i] * dt))
+    if not math.isfinite(ratio):
+        return -1
+    limited = 0.0
+    for i in range(n):
+        dv = v[i] - dqp[i]
+        if ratio > 1.0:
+            dv = dv / ratio
+        # q_cmd = q_prev + (dq_prev + dv)·dt, within [min(q_min, q_prev), max(q_max, q_prev)]
+        p = qp[i]
+        c = p + (dqp[i] + dv) * dt
+        upper = q_max[i] if q_max[i] > p else p
+        lower = q_min[i] if q_min[i] < p else p
+        c = (c if c < upper else upper) if c > lower else lower
+        q_cmd[i] = c
+        v[i] = (c - p) / dt
+        limited = max(limited, abs(c - qr[i]))
+    return 1 if limited > 1e-9 else 0

@@ -388,7 +388,8 @@ class CompiledChain:
 
 def warm_cache(n: int = 6) -> None:
     """Compile every kernel into numba's on-disk cache (scripts/bootstrap calls it once); the types are those
-    of any chain, the constants of this synthetic n-joint one do not matter."""
+    of any chain, the constants of this synthetic n-joint one do not matter. (The joint limiter's kernel
+    compiles when a `JointLimiter` is built: `VfdmSolver` builds one.)"""
     eye = np.tile(np.eye(3), (n, 1, 1))
     CompiledChain(SerialChain(
         placement_R=eye, placement_p=np.tile([0.0, 0.0, 0.1], (n, 1)), axis=np.tile([0.0, 0.0, 1.0], (n, 1)),
