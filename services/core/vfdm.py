@@ -91,7 +91,7 @@ class VfdmParams:
         virtual: inertias of the virtual model.
         compiled: run the paper variant's iterations through the compiled kernel (services.core.vfdm_kernel)
             where it applies (serial revolute chains, base-frame errors); the pinocchio path otherwise. Same
-            mathematics, results equal to ~1e-13 rad; ≈ 8× faster per cycle (bench/vfdm_cycle.py).
+            mathematics, results equal to ~1e-11 rad; ≈ 7× faster per internal iteration (bench/vfdm_cycle.py).
     """
 
     variant: Variant = "paper"
