@@ -28,6 +28,8 @@ from services.interfaces.messages import OdsControlRequest
 from services.interfaces.scenario import Scenario, load_scenario, resolve_scenario_path
 from services.interfaces.tomlconfig import ConfigError
 from services.ods.node import OdsNode
+from services.recorder.writer import RecordingWriter
+from services.recorder.writer_process import WriterProcess
 from services.runtime.bus import LocalBus
 from services.runtime.clock import SimClock
 from services.runtime.service import Node, StatusPublisher
@@ -171,18 +173,21 @@ def simulate(
     lab_name: str = "",
     progress: bool = False,
     key_prefix: str = "emu",
+    writer_process: bool = True,
 ) -> dict[str, object]:
-    """Run a scenario headless and record it; returns a summary (speed, metrics)."""
+    """Run a scenario headless and record it; returns a summary (speed, metrics).
+
+    `writer_process`: write the mcap file in a child process (`WriterProcess`: the second core frames and
+    compresses while this one simulates; the same bytes as the in-process `RecordingWriter`)."""
     scenario = load_scenario(scenario_name)
     lab = load_lab(lab_name or scenario.lab)
     duration = duration_s if duration_s is not None else scenario.scenario.duration_s
-    writer = None
+    writer: RecordingWriter | WriterProcess | None = None
     if out is not None:
-        from services.recorder.writer import RecordingWriter
-
         sc_path = resolve_scenario_path(scenario_name)
         lab_path = resolve_lab_path(lab_name or scenario.lab)
-        writer = RecordingWriter(
+        make_writer = WriterProcess if writer_process else RecordingWriter
+        writer = make_writer(
             out, overwrite=overwrite, key_prefix=key_prefix, environment=False,  # same inputs -> same bytes
             attachments={
                 f"scenario/{sc_path.name}": ("application/toml", sc_path.read_bytes()),
@@ -191,20 +196,30 @@ def simulate(
             metadata={"orbitemu.run": {"mode": "simulate", "scenario": scenario.scenario.name, "seed": str(seed),
                                        "duration_s": repr(duration)}},
         )
-    sim = Simulation(scenario, lab, seed=seed, key_prefix=key_prefix, scenario_name=scenario_name,
-                     keep_messages=True)
-    if writer is not None:
-        sim.bus.taps.append(lambda k, m, t: writer.write_msg(k, m, t))
-    t0 = time.perf_counter()
     try:
-        sim.run(duration, progress=ProgressBar(progress))
-    finally:
-        sim.close()
-    wall = time.perf_counter() - t0
-    from services.recorder.metrics import compute_metrics
+        sim = Simulation(scenario, lab, seed=seed, key_prefix=key_prefix, scenario_name=scenario_name,
+                         keep_messages=True)
+        if writer is not None:
+            sim.bus.taps.append(writer.write_msg)
+        t0 = time.perf_counter()
+        try:
+            sim.run(duration, progress=ProgressBar(progress))
+        finally:
+            sim.close()
+        from services.recorder.metrics import compute_metrics
 
-    e_expected = scenario.contact.restitution if len(scenario.satellite) > 1 else None
-    metrics = compute_metrics(sim.messages, key_prefix=key_prefix, expected_restitution=e_expected)
+        e_expected = scenario.contact.restitution if len(scenario.satellite) > 1 else None
+        metrics = compute_metrics(sim.messages, key_prefix=key_prefix, expected_restitution=e_expected)
+        if writer is not None:
+            writer.add_metadata("orbitemu.simulate_metrics", {k: repr(v) for k, v in metrics.flat().items()})
+            writer.close()
+    except BaseException:
+        if isinstance(writer, WriterProcess):  # a failed run keeps what reached the file, as a complete file
+            writer.abort()
+        elif writer is not None:
+            writer.close()
+        raise
+    wall = time.perf_counter() - t0  # the run, its metrics and the finished file: what the user waits for
     summary: dict[str, object] = {
         "scenario": scenario.scenario.name,
         "duration_s": duration,
@@ -213,9 +228,6 @@ def simulate(
         "messages": len(sim.messages),
         "metrics": metrics.to_dict(),
     }
-    if writer is not None:
-        writer.add_metadata("orbitemu.simulate_metrics", {k: repr(v) for k, v in metrics.flat().items()})
-        writer.close()
     return summary
 
 

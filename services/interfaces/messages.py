@@ -19,7 +19,7 @@ import msgspec
 # ---------------------------------------------------------------------------------------------------------------
 
 
-class Time(msgspec.Struct, frozen=True):
+class Time(msgspec.Struct, frozen=True, gc=False):
     """A time stamp: whole seconds and nanoseconds (Foxglove `Time`)."""
 
     sec: int
@@ -63,7 +63,7 @@ class Vector3(msgspec.Struct, frozen=True):
         return cls(x=a, y=b, z=c)
 
 
-class Quaternion(msgspec.Struct, frozen=True):
+class Quaternion(msgspec.Struct, frozen=True, gc=False):
     """A unit quaternion, scalar last (Foxglove `Quaternion`)."""
 
     x: float
@@ -82,21 +82,21 @@ class Quaternion(msgspec.Struct, frozen=True):
         return cls(x=a, y=b, z=c, w=d)
 
 
-class Pose(msgspec.Struct, frozen=True):
+class Pose(msgspec.Struct, frozen=True, gc=False):
     """A rigid pose (Foxglove `Pose`): position [m] and orientation of a child frame in a parent frame."""
 
     position: Vector3
     orientation: Quaternion
 
 
-class Twist(msgspec.Struct, frozen=True):
+class Twist(msgspec.Struct, frozen=True, gc=False):
     """Linear [m/s] and angular [rad/s] velocity, both expressed in the message's frame."""
 
     linear: Vector3
     angular: Vector3
 
 
-class Wrench(msgspec.Struct, frozen=True):
+class Wrench(msgspec.Struct, frozen=True, gc=False):
     """Force [N] and torque [N·m] expressed in the message's frame."""
 
     force: Vector3
@@ -112,7 +112,7 @@ IDENTITY_Q = Quaternion(0.0, 0.0, 0.0, 1.0)
 # ---------------------------------------------------------------------------------------------------------------
 
 
-class SatelliteState(msgspec.Struct, frozen=True):
+class SatelliteState(msgspec.Struct, frozen=True, gc=False):
     """`emu/sat/{sat}/state`: one satellite's state in the CW frame R, from the ODS (paper eqs. 1–7).
 
     `pose` is the satellite body (its COM) in R; `twist.linear` is the velocity in R; `twist.angular` is the
@@ -135,7 +135,7 @@ class SatelliteState(msgspec.Struct, frozen=True):
     frame_id: str = "R"
 
 
-class ContactWrench(msgspec.Struct, frozen=True):
+class ContactWrench(msgspec.Struct, frozen=True, gc=False):
     """`emu/sat/{sat}/wrench`: the external contact wrench on a satellite at its COM, in R axes (ftsensor).
 
     `faulty` marks a wrench that must not move the satellite (sensor fault, timeout, saturation...); the ODS
@@ -161,7 +161,7 @@ class ContactWrench(msgspec.Struct, frozen=True):
     frame_id: str = "R"
 
 
-class RawWrench(msgspec.Struct, frozen=True):
+class RawWrench(msgspec.Struct, frozen=True, gc=False):
     """`emu/ft/{sensor}/raw`: force/torque as measured, sensor axes, torque about the sensor origin."""
 
     SCHEMA: ClassVar[str] = "orbitemu.RawWrench"
@@ -177,7 +177,7 @@ class RawWrench(msgspec.Struct, frozen=True):
     frame_id: str = ""
 
 
-class RobotState(msgspec.Struct, frozen=True):
+class RobotState(msgspec.Struct, frozen=True, gc=False):
     """`emu/robot/{robot}/state`: measured joints and the actual TCP (= mockup COM) pose, from a controller.
 
     The TCP is given in the robot base frame and in R, so it compares directly with its satellite's state.
@@ -206,7 +206,7 @@ class RobotState(msgspec.Struct, frozen=True):
     backend: str = "sim"
 
 
-class RobotTarget(msgspec.Struct, frozen=True):
+class RobotTarget(msgspec.Struct, frozen=True, gc=False):
     """`emu/robot/{robot}/target`: the TCP target being tracked (after latency feed-forward), base frame."""
 
     SCHEMA: ClassVar[str] = "orbitemu.RobotTarget"
@@ -219,7 +219,7 @@ class RobotTarget(msgspec.Struct, frozen=True):
     frame_id: str = ""
 
 
-class EStop(msgspec.Struct, frozen=True):
+class EStop(msgspec.Struct, frozen=True, gc=False):
     """`emu/estop`: latched emergency stop (`engaged=True`) or its release."""
 
     SCHEMA: ClassVar[str] = "orbitemu.EStop"
@@ -230,7 +230,7 @@ class EStop(msgspec.Struct, frozen=True):
     reason: str = ""
 
 
-class ServiceStatus(msgspec.Struct, frozen=True):
+class ServiceStatus(msgspec.Struct, frozen=True, gc=False):
     """`emu/status/{service}/{id}`: a service's health, published at ~2 Hz.
 
     `state` is the service's own state word (e.g. ODS run state, controller mode); `loop_*` are the fixed-rate
@@ -253,7 +253,7 @@ class ServiceStatus(msgspec.Struct, frozen=True):
     deadline_misses: int = 0
 
 
-class FrameTransform(msgspec.Struct, frozen=True):
+class FrameTransform(msgspec.Struct, frozen=True, gc=False):
     """Foxglove `FrameTransform`: pose of `child_frame_id` in `parent_frame_id` (recordings, 3D panel)."""
 
     SCHEMA: ClassVar[str] = "foxglove.FrameTransform"
@@ -272,7 +272,7 @@ class FrameTransform(msgspec.Struct, frozen=True):
 ODS_COMMANDS = ("status", "load", "start", "pause", "resume", "reset", "stop")
 
 
-class OdsControlRequest(msgspec.Struct, frozen=True):
+class OdsControlRequest(msgspec.Struct, frozen=True, gc=False):
     """`emu/ods/control` request. `scenario` (a path or a name under scenarios/) goes with "load"."""
 
     SCHEMA: ClassVar[str] = "orbitemu.OdsControlRequest"
@@ -282,7 +282,7 @@ class OdsControlRequest(msgspec.Struct, frozen=True):
     reason: str = ""
 
 
-class OdsControlReply(msgspec.Struct, frozen=True):
+class OdsControlReply(msgspec.Struct, frozen=True, gc=False):
     """`emu/ods/control` reply: whether the command was applied, and the ODS state after it."""
 
     SCHEMA: ClassVar[str] = "orbitemu.OdsControlReply"
@@ -295,7 +295,7 @@ class OdsControlReply(msgspec.Struct, frozen=True):
     pause_reason: str = ""
 
 
-class Gains(msgspec.Struct, frozen=True):
+class Gains(msgspec.Struct, frozen=True, gc=False):
     """VFDM gains (paper eq. 13, Table 1) that can change live."""
 
     p_trans: float
@@ -306,7 +306,7 @@ class Gains(msgspec.Struct, frozen=True):
     iterations: int
 
 
-class GainsRequest(msgspec.Struct, frozen=True):
+class GainsRequest(msgspec.Struct, frozen=True, gc=False):
     """`emu/robot/{robot}/gains` request: "get", or "set" with the fields to change (others kept)."""
 
     SCHEMA: ClassVar[str] = "orbitemu.GainsRequest"
@@ -320,7 +320,7 @@ class GainsRequest(msgspec.Struct, frozen=True):
     iterations: int | None = None
 
 
-class GainsReply(msgspec.Struct, frozen=True):
+class GainsReply(msgspec.Struct, frozen=True, gc=False):
     """`emu/robot/{robot}/gains` reply: the gains in force after the request."""
 
     SCHEMA: ClassVar[str] = "orbitemu.GainsReply"
@@ -333,7 +333,7 @@ class GainsReply(msgspec.Struct, frozen=True):
 SENSOR_COMMANDS = ("status", "tare", "clear_fault", "push")
 
 
-class SensorCommandRequest(msgspec.Struct, frozen=True):
+class SensorCommandRequest(msgspec.Struct, frozen=True, gc=False):
     """`emu/ft/{sensor}/command` request: tare, clear a latched fault, or an operator push (sim backend).
 
     A push is a force of `magnitude_n` along `direction` (R axes, normalised by the sensor) at the mockup COM,
@@ -348,7 +348,7 @@ class SensorCommandRequest(msgspec.Struct, frozen=True):
     duration_s: float = 0.0
 
 
-class SensorCommandReply(msgspec.Struct, frozen=True):
+class SensorCommandReply(msgspec.Struct, frozen=True, gc=False):
     """`emu/ft/{sensor}/command` reply."""
 
     SCHEMA: ClassVar[str] = "orbitemu.SensorCommandReply"
