@@ -105,3 +105,34 @@ def test_rejects_bad_q0(robot) -> None:
     """q0 must be 6 finite angles."""
     with pytest.raises(ValueError, match="q0"):
         SimRobot(robot, np.array([0.0, np.nan, 0, 0, 0, 0]))
+
+
+def test_compiled_servo_is_its_python_source_bit_for_bit() -> None:
+    """The numba kernels give the numbers of their own source run by the interpreter (IEEE operations in the
+    same order, no contraction into FMAs): random states, with the speed and acceleration clips active."""
+    from services.controller.backends.sim import _check_setpoints, _servo_steps
+
+    rng = np.random.default_rng(7)
+    v_max = np.array([2.0, 2.0, 3.1, 3.1, 3.1, 3.1])
+    hit_clip = 0
+    for trial in range(300):
+        q, dq, qf = rng.normal(size=6), rng.normal(size=6) * 0.5, rng.normal(size=6)
+        q_set = q + rng.normal(size=6) * (0.5 if trial % 2 else 1e-3)
+        args = (q_set, v_max, int(rng.integers(1, 9)), 0.0005, float(rng.uniform(0.001, 0.5)), 300.0, 0.0125,
+                bool(trial % 3), bool(trial % 5))
+        a = [x.copy() for x in (q, dq, qf)]
+        b = [x.copy() for x in (q, dq, qf)]
+        _servo_steps(*a, *args)
+        _servo_steps.py_func(*b, *args)
+        for x, y in zip(a, b, strict=True):
+            assert x.tobytes() == y.tobytes()
+        if args[-2]:  # clipping on: count the trials in which it changed the result
+            c = [x.copy() for x in (q, dq, qf)]
+            _servo_steps(*c, *args[:-2], False, args[-1])
+            hit_clip += int(c[1].tobytes() != a[1].tobytes())
+        prev, v_prev = q + rng.normal(size=6) * 0.01, rng.normal(size=6)
+        outs = [np.empty(6) for _ in range(4)]
+        j1 = _check_setpoints(q, prev, v_prev, 0.002, v_max, 1.05, 25.0, outs[0], outs[1])
+        j2 = _check_setpoints.py_func(q, prev, v_prev, 0.002, v_max, 1.05, 25.0, outs[2], outs[3])
+        assert j1 == j2 and outs[0].tobytes() == outs[2].tobytes() and outs[1].tobytes() == outs[3].tobytes()
+    assert hit_clip > 20  # the clipping branches were exercised

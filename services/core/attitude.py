@@ -367,6 +367,20 @@ class AttitudePropagator:
         """ℂ (N, 3, 3): body → R rotation matrices, consistent with the quaternion (a copy)."""
         return self._s[_R : _H + 3].T.reshape(self.n, 3, 3).copy()
 
+    def rows(self) -> list[tuple[list[float], list[float]]]:
+        """Per satellite, plain floats: (q_R_body xyzw, body rate relative to R in R axes ℂ·ω_rel), ω_rel = ω − Ω ĥ
+        elementwise as `relative_rate_body`, each row of ℂ·ω_rel summed left to right (`snapshot` uses these)."""
+        s = self._s[: _H + 3].tolist()
+        om = self.omega
+        out = []
+        for n in range(self.n):
+            w0, w1, w2 = (s[_W + j][n] - om * s[_H + j][n] for j in range(3))
+            c = [s[_R + k][n] for k in range(9)]
+            out.append(([s[_Q + k][n] for k in range(4)],
+                        [c[0] * w0 + c[1] * w1 + c[2] * w2, c[3] * w0 + c[4] * w1 + c[5] * w2,
+                         c[6] * w0 + c[7] * w1 + c[8] * w2]))
+        return out
+
     @property
     def relative_rate_body(self) -> np.ndarray:
         """ω_rel = ω − Ω ĥ (N, 3) [rad/s]: body rate relative to R, body axes."""

@@ -147,18 +147,23 @@ class OdsEngine:
         self._steps += 1
 
     def snapshot(self) -> OdsSnapshot:
-        """Frozen copies of the state (see OdsSnapshot)."""
-        rot = self._attitude.rotation_R_body
-        w_rel = self._attitude.relative_rate_body
+        """Frozen copies of the state (see OdsSnapshot; the numbers of `rows`)."""
         return OdsSnapshot(
             time_s=self.time_s,
             ids=self.ids,
             position=_frozen(self._trans[0:3].T),
             velocity=_frozen(self._trans[3:6].T),
             orientation_xyzw=_frozen(self._attitude.quaternion_xyzw),
-            angular_velocity_R=_frozen(np.einsum("nij,nj->ni", rot, w_rel)),
-            angular_velocity_body=_frozen(w_rel),
+            angular_velocity_R=_frozen(np.array([w for _, w in self._attitude.rows()])),
+            angular_velocity_body=_frozen(self._attitude.relative_rate_body),
         )
+
+    def rows(self) -> list[tuple[list[float], list[float], list[float], list[float]]]:
+        """Per satellite (order of `ids`), plain floats: position, velocity, orientation xyzw, body rate relative
+        to R in R axes — `snapshot`'s numbers without the arrays (the ODS publishes these every tick)."""
+        t = self._trans[:6].tolist()
+        return [([t[0][n], t[1][n], t[2][n]], [t[3][n], t[4][n], t[5][n]], q, w)
+                for n, (q, w) in enumerate(self._attitude.rows())]
 
     @property
     def angular_velocity_inertial_body(self) -> np.ndarray:

@@ -20,7 +20,7 @@ import numpy as np
 
 from services.core.attitude import box_inertia
 from services.core.orbit import mean_motion
-from services.interfaces.convert import pose_msg_xyzw, twist_msg, wrench_msg
+from services.interfaces.convert import pose_msg_xyzw
 from services.interfaces.keys import Keys
 from services.interfaces.messages import (
     ODS_COMMANDS,
@@ -29,6 +29,9 @@ from services.interfaces.messages import (
     OdsControlRequest,
     SatelliteState,
     Time,
+    Twist,
+    Vector3,
+    Wrench,
 )
 from services.interfaces.scenario import Scenario, load_scenario
 from services.ods.engine import OdsEngine, SatelliteSpec
@@ -321,17 +324,18 @@ class OdsNode(Node):
         return False
 
     def _publish(self, now_ns: int) -> None:
-        snap = self.engine.snapshot()
         stamp = Time.from_ns(now_ns)
-        for i, sat_id in enumerate(snap.ids if hasattr(snap, "ids") else self.engine.ids):
+        time_s = self.engine.time_s
+        forces, torques = self._applied_f.tolist(), self._applied_t.tolist()
+        for i, (sat_id, (p, v, q, w)) in enumerate(zip(self.engine.ids, self.engine.rows(), strict=True)):
             msg = SatelliteState(
                 timestamp=stamp,
                 sat_id=sat_id,
-                scenario_time_s=snap.time_s,
+                scenario_time_s=time_s,
                 run_state=self.run_state,
-                pose=pose_msg_xyzw(snap.position[i], snap.orientation_xyzw[i]),
-                twist=twist_msg(snap.velocity[i], snap.angular_velocity_R[i]),
-                applied_wrench=wrench_msg(self._applied_f[i], self._applied_t[i]),
+                pose=pose_msg_xyzw(p, q),
+                twist=Twist(linear=Vector3(*v), angular=Vector3(*w)),
+                applied_wrench=Wrench(force=Vector3(*forces[i]), torque=Vector3(*torques[i])),
                 wrench_stale=bool(self._stale[i]),
                 wrench_stamp=self._wrench_stamp[i],
             )

@@ -31,6 +31,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from services.controller.backends.base import RobotBackend, RobotMeasurement
@@ -96,6 +97,7 @@ class SimRobot(RobotBackend):
         self._holding = False
         self._closed = False
         self._alpha_cache: dict[tuple[float, float], float] = {}
+        warm_cache()  # compile (or load numba's cache) now, not in the first control cycle
 
     def read(self) -> RobotMeasurement:
         """Actual joints, velocities and protective-stop state (no force sensor in the sim: tcp_force None)."""
@@ -121,30 +123,25 @@ class SimRobot(RobotBackend):
         if q_set.shape != self.q.shape or not _all_finite(q_set):
             self._stop(f"invalid set-point {q_set!r}")
         elif not self.protective_stop and period_s > 0.0:
-            # Plain floats on the 6 joints (elementwise IEEE arithmetic: the numbers of the array expressions
-            # (q_set − q_set_prev)/T, (v − v_prev)/T, |v| > v_max·(1 + tol), |a| > a_max, bit for bit).
-            qs = q_set.tolist()
-            v_set = [(a - b) / period_s for a, b in zip(qs, self.q_set.tolist(), strict=True)]
-            a_set = [(a - b) / period_s for a, b in zip(v_set, self._v_set.tolist(), strict=True)]
+            # Compiled (`_check_setpoints`): the elementwise IEEE operations of the array expressions
+            # (q_set − q_set_prev)/T, (v − v_prev)/T, |v| > v_max·(1 + tol), |a| > a_max, bit for bit.
+            v_set, a_set = np.empty_like(q_set), np.empty_like(q_set)
             tol = 1.0 + p.speed_tolerance
-            a_lim = p.protective_acceleration_rad_s2
-            over = [
-                abs(v) > vm * tol or abs(a) > a_lim
-                for v, a, vm in zip(v_set, a_set, self.model.dq_max_rad_s.tolist(), strict=True)
-            ]
-            if True in over:
+            j = _check_setpoints(q_set, self.q_set, self._v_set, float(period_s), self.model.dq_max_rad_s,
+                                 tol, float(p.protective_acceleration_rad_s2), v_set, a_set)
+            if j >= 0:
                 self.violations += 1
                 if p.protective_stop_enabled:
-                    j = over.index(True)
-                    kind = "speed" if abs(v_set[j]) > self.model.dq_max_rad_s.tolist()[j] * tol else "acceleration"
+                    vj, aj = float(v_set[j]), float(a_set[j])
+                    kind = "speed" if abs(vj) > float(self.model.dq_max_rad_s[j]) * tol else "acceleration"
                     self._stop(
                         f"protective stop: joint {j} set-point {kind} limit at t={self.time_s:.4f} s "
-                        f"(v={v_set[j]:.3f} rad/s, a={a_set[j]:.1f} rad/s²)"
+                        f"(v={vj:.3f} rad/s, a={aj:.1f} rad/s²)"
                     )
                     self.advance(period_s)
                     return
-            self._v_set = np.array(v_set)
-            self.q_set = np.array(qs)
+            self._v_set = v_set
+            self.q_set = q_set.copy()
             self._holding = False
         self.advance(period_s)
 
@@ -161,45 +158,16 @@ class SimRobot(RobotBackend):
                 self.time_s += h
             self.dq[:] = 0.0
             return
-        # Plain floats per joint: the same elementwise operations, in the same order, as the array form
-        #   q_f += (q_set − q_f)·α;  v = gain·(q_f − q);  v = clip(v, −v_max, v_max);
-        #   v = clip(v, dq − a_max·h, dq + a_max·h);  dq = v;  q = q + v·h
-        # (clip(x, lo, hi) = min(max(x, lo), hi) with numpy's tie rule: x ≤ lo → lo, x ≥ hi → hi).
-        gain = p.gain
-        a_h = p.protective_acceleration_rad_s2 * h
-        enforce = p.enforce_limits
-        smooth = not self._holding
-        q, dq, qf = self.q.tolist(), self.dq.tolist(), self.q_filtered.tolist()
-        steps = range(n)
-        for i, (qs_i, lim) in enumerate(zip(self.q_set.tolist(), self.model.dq_max_rad_s.tolist(), strict=True)):
-            # The joints are independent: run each joint's sub-steps with its state in locals.
-            f, x, d = qf[i], q[i], dq[i]
-            for _ in steps:
-                if smooth:
-                    f = f + (qs_i - f) * alpha
-                v = gain * (f - x)
-                if enforce:
-                    if v <= -lim:
-                        v = -lim
-                    if v >= lim:
-                        v = lim
-                    lo = d - a_h
-                    if v <= lo:
-                        v = lo
-                    hi = d + a_h
-                    if v >= hi:
-                        v = hi
-                d = v
-                x = x + v * h
-            qf[i], q[i], dq[i] = f, x, d
+        q, dq, qf = self.q.copy(), self.dq.copy(), self.q_filtered.copy()
+        _servo_steps(q, dq, qf, self.q_set, self.model.dq_max_rad_s, n, float(h), float(alpha), float(p.gain),
+                     float(p.protective_acceleration_rad_s2 * h), bool(p.enforce_limits), not self._holding)
         time_s = self.time_s
-        for _ in steps:
+        for _ in range(n):
             time_s += h
         self.time_s = time_s
-        self.q = np.array(q)
-        self.dq = np.array(dq)
-        if smooth:
-            self.q_filtered = np.array(qf)
+        self.q, self.dq = q, dq
+        if not self._holding:
+            self.q_filtered = qf
 
     def _alpha(self, h: float, tau: float) -> float:
         """Smoothing factor 1 − exp(−h/τ) of a sub-step (numpy's exp, as the array form; cached per (h, τ))."""
@@ -235,6 +203,56 @@ class SimRobot(RobotBackend):
     def close(self) -> None:
         """Mark closed (idempotent)."""
         self._closed = True
+
+
+_jit = numba.njit(cache=True, nogil=True, error_model="numpy")
+
+
+@_jit
+def _check_setpoints(qs, q_prev, v_prev, period, v_max, tol, a_lim, v, a):  # type: ignore[no-untyped-def]
+    """Set-point speed and acceleration per joint into `v`, `a`; the first joint over a limit, or −1."""
+    first = -1
+    for i in range(qs.shape[0]):
+        v[i] = (qs[i] - q_prev[i]) / period
+        a[i] = (v[i] - v_prev[i]) / period
+        if first < 0 and (abs(v[i]) > v_max[i] * tol or abs(a[i]) > a_lim):
+            first = i
+    return first
+
+
+@_jit
+def _servo_steps(q, dq, qf, q_set, v_max, n, h, alpha, gain, a_h, enforce, smooth):  # type: ignore[no-untyped-def]
+    """`n` servo sub-steps of length `h` in place, per joint, the elementwise operations of the array form in
+    the same order:  q_f += (q_set − q_f)·α;  v = gain·(q_f − q);  v = clip(v, −v_max, v_max);
+    v = clip(v, dq − a_max·h, dq + a_max·h);  dq = v;  q = q + v·h
+    (clip(x, lo, hi) = min(max(x, lo), hi) with numpy's tie rule: x ≤ lo → lo, x ≥ hi → hi)."""
+    for i in range(q.shape[0]):  # the joints are independent: each joint's sub-steps with its state in locals
+        f, x, d, qs, lim = qf[i], q[i], dq[i], q_set[i], v_max[i]
+        for _ in range(n):
+            if smooth:
+                f = f + (qs - f) * alpha
+            v = gain * (f - x)
+            if enforce:
+                if v <= -lim:
+                    v = -lim
+                if v >= lim:
+                    v = lim
+                lo = d - a_h
+                if v <= lo:
+                    v = lo
+                hi = d + a_h
+                if v >= hi:
+                    v = hi
+            d = v
+            x = x + v * h
+        qf[i], q[i], dq[i] = f, x, d
+
+
+def warm_cache() -> None:
+    """Compile the servo kernels into numba's on-disk cache (scripts/bootstrap; `SimRobot` does it too)."""
+    z = np.zeros(6)
+    _check_setpoints(z, z, z, 0.002, np.ones(6), 1.05, 25.0, np.empty(6), np.empty(6))
+    _servo_steps(z.copy(), z.copy(), z.copy(), z, np.ones(6), 1, 0.0005, 0.005, 300.0, 0.0125, True, True)
 
 
 def _all_finite(x: np.ndarray) -> bool:
