@@ -20,6 +20,7 @@ import numpy as np
 import pinocchio as pin
 
 from services.controller.ur10e import Ur10eModel
+from services.core.finite import all_finite
 from services.core.ik import IKGains, IKSolver
 from services.core.ik_baselines import BaselineParams, BaselineSolver
 from services.core.vfdm import VfdmParams, VfdmSolver
@@ -217,7 +218,7 @@ class ControllerCore:
         empty to track.
         """
         q_meas = np.asarray(q_measured, dtype=float)
-        meas_finite = _all_finite(q_meas)
+        meas_finite = all_finite(q_meas)
         if self._q_cmd is None or self._dq_cmd is None:
             start = q_meas if meas_finite else np.zeros(self.model.nq)
             self._q_cmd = start.copy()
@@ -323,11 +324,6 @@ def make_solver(
         bp = dataclasses.replace(baseline_params or BaselineParams(), method=name)
         return BaselineSolver(model.model, model.tcp_frame_id, model.limits, gains, bp)
     raise ValueError(f"unknown solver {name!r}; valid: vfdm, pinv, dls, transpose")
-
-
-def _all_finite(x: np.ndarray) -> bool:
-    """``np.all(np.isfinite(x))``; one reduction when the sum is finite (then every entry is)."""
-    return math.isfinite(float(x.sum())) or bool(np.all(np.isfinite(x)))
 
 
 def _outside_box(p: np.ndarray, lo: tuple[float, ...], hi: tuple[float, ...]) -> bool:

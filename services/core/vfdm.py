@@ -32,6 +32,7 @@ from typing import Literal
 import numpy as np
 import pinocchio as pin
 
+from services.core.finite import all_finite
 from services.core.ik import (
     IKGains,
     IKResult,
@@ -387,14 +388,14 @@ class VfdmSolver(IKSolver):
     def solve(self, q_measured: np.ndarray, base_T_target: pin.SE3, cycle_dt_s: float) -> IKResult:
         """One control cycle (see :class:`IKSolver`): sync with ``q_measured``, iterate, limit, check finiteness."""
         q_meas = np.asarray(q_measured, dtype=float)
-        if not (_finite(q_meas) and cycle_dt_s > 0.0 and _se3_finite(base_T_target)):
+        if not (all_finite(q_meas) and cycle_dt_s > 0.0 and _se3_finite(base_T_target)):
             return self._fault(q_meas, "non-finite input (q_measured, target or cycle_dt_s)")
         try:
             q_raw = self.iterate(q_meas, base_T_target, int(self._gains.iterations))
             err_p, err_r = self._first_error
         except (ValueError, RuntimeError, FloatingPointError) as exc:  # pinocchio raises on invalid input
             return self._fault(q_meas, f"solver error: {exc}")
-        if not (_finite(q_raw) and _finite(self._dq_virtual)):
+        if not (all_finite(q_raw) and all_finite(self._dq_virtual)):
             return self._fault(q_meas, "non-finite joint solution")
         raw_list = q_raw.tolist()
         last = self._q_last
@@ -492,13 +493,8 @@ def _clamp_threshold(max_norm: float) -> float:
     return max_norm * max_norm * (1.0 - 1e-12)
 
 
-def _finite(x: np.ndarray) -> bool:
-    """All entries finite (one reduction: a sum is finite iff every entry is, for the magnitudes here)."""
-    return math.isfinite(float(x.sum()))
-
-
 def _se3_finite(M: pin.SE3) -> bool:
-    return _finite(M.rotation) and _finite(M.translation)
+    return all_finite(M.rotation) and all_finite(M.translation)
 
 
 def _outward_beyond_limits(

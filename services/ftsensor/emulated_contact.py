@@ -163,7 +163,7 @@ class StateContact:
         gap = _face_gap(Pa, self._half[0], Pb, self._half[1])
         ux, uy, uz = va[0] - vb[0], va[1] - vb[1], va[2] - vb[2]
         closing = math.sqrt(ux * ux + uy * uy + uz * uz)
-        self.engaged = bool(cw.contact is not None or self.force_lab.any()
+        self.engaged = bool(cw.contact is not None or np.count_nonzero(self.force_lab)
                             or gap < closing * self.ENGAGE_HORIZON_S + self.ENGAGE_MARGIN_M)
         self.updates += 1
         return True

@@ -373,7 +373,7 @@ class FtSensorNode(Node):
         if t_scn is not None:
             if self._has_pushes and self._t_scn_prev is not None and t_scn > self._t_scn_prev:
                 f_R, t_R = self.pushes.mean_wrench(self._t_scn_prev, t_scn)
-                if f_R[0].any() or t_R[0].any():  # this slice of the push, for exactly this interval
+                if np.count_nonzero(f_R[0]) or np.count_nonzero(t_R[0]):  # this slice of the push, for this interval
                     push_tag = (self._t_scn_prev, t_scn - self._t_scn_prev)
                 pf = mat_vec(self._lab_R_R, tuple(f_R[0].tolist()))  # type: ignore[arg-type]
                 pt = mat_vec(self._lab_R_R, tuple(t_R[0].tolist()))  # type: ignore[arg-type]

@@ -264,7 +264,7 @@ class OdsNode(Node):
                     self._in_contact[i] = False
         force, torque = self.wrenches.current(now_s)
         self._stale = self.wrenches.stale
-        if force.any() or torque.any():
+        if np.count_nonzero(force) or np.count_nonzero(torque):  # = .any(), without its Python wrapper
             self._last_active_ns = now_ns
         if self.run_state == "running" and self._origin_ns is not None:
             target = (now_ns - self._origin_ns) // self.step_ns
@@ -291,7 +291,7 @@ class OdsNode(Node):
                             self._applied_f[i] += pk[0]
                             self._applied_t[i] += pk[1]
                             self._last_active_ns = now_ns
-                if pf.any():
+                if np.count_nonzero(pf):
                     self._last_active_ns = now_ns
                 self.engine.step(self._applied_f, self._applied_t)
                 self._steps_done += 1

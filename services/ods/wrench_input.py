@@ -93,7 +93,7 @@ class WrenchInput:
         self.stale_counts += stale
         force = self._force * self.force_scale
         torque = self._torque * self.torque_scale
-        if stale.any():  # same as np.where(fresh, x, 0.0)
+        if np.count_nonzero(stale):  # same as np.where(fresh, x, 0.0)
             force[stale] = 0.0
             torque[stale] = 0.0
         return force, torque

@@ -28,7 +28,6 @@ about −1.5 ms.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numba
@@ -36,6 +35,7 @@ import numpy as np
 
 from services.controller.backends.base import RobotBackend, RobotMeasurement
 from services.controller.ur10e import Ur10eModel
+from services.core.finite import all_finite
 
 
 @dataclass(frozen=True)
@@ -120,7 +120,7 @@ class SimRobot(RobotBackend):
             raise RuntimeError("SimRobot is closed")
         q_set = np.asarray(q_set, dtype=float)
         p = self.params
-        if q_set.shape != self.q.shape or not _all_finite(q_set):
+        if q_set.shape != self.q.shape or not all_finite(q_set):
             self._stop(f"invalid set-point {q_set!r}")
         elif not self.protective_stop and period_s > 0.0:
             # Compiled (`_check_setpoints`): the elementwise IEEE operations of the array expressions
@@ -254,7 +254,3 @@ def warm_cache() -> None:
     _check_setpoints(z, z, z, 0.002, np.ones(6), 1.05, 25.0, np.empty(6), np.empty(6))
     _servo_steps(z.copy(), z.copy(), z.copy(), z, np.ones(6), 1, 0.0005, 0.005, 300.0, 0.0125, True, True)
 
-
-def _all_finite(x: np.ndarray) -> bool:
-    """``np.all(np.isfinite(x))``; one reduction when the sum is finite (then every entry is)."""
-    return math.isfinite(float(x.sum())) or bool(np.all(np.isfinite(x)))
