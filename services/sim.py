@@ -196,9 +196,12 @@ def simulate(
             metadata={"orbitemu.run": {"mode": "simulate", "scenario": scenario.scenario.name, "seed": str(seed),
                                        "duration_s": repr(duration)}},
         )
+    from services.recorder.metrics import MetricsCollector, compute_metrics
+
+    collected = MetricsCollector()  # the numbers the metrics use, not the messages: memory stays flat
     try:
-        sim = Simulation(scenario, lab, seed=seed, key_prefix=key_prefix, scenario_name=scenario_name,
-                         keep_messages=True)
+        sim = Simulation(scenario, lab, seed=seed, key_prefix=key_prefix, scenario_name=scenario_name)
+        sim.bus.taps.append(collected.add)
         if writer is not None:
             sim.bus.taps.append(writer.write_msg)
         t0 = time.perf_counter()
@@ -206,10 +209,8 @@ def simulate(
             sim.run(duration, progress=ProgressBar(progress))
         finally:
             sim.close()
-        from services.recorder.metrics import compute_metrics
-
         e_expected = scenario.contact.restitution if len(scenario.satellite) > 1 else None
-        metrics = compute_metrics(sim.messages, key_prefix=key_prefix, expected_restitution=e_expected)
+        metrics = compute_metrics(collected.inputs(), expected_restitution=e_expected)
         if writer is not None:
             writer.add_metadata("orbitemu.simulate_metrics", {k: repr(v) for k, v in metrics.flat().items()})
             writer.close()
@@ -225,7 +226,7 @@ def simulate(
         "duration_s": duration,
         "wall_s": round(wall, 3),
         "speed_x": round((duration + WARMUP_S) / wall, 2) if wall > 0 else float("inf"),
-        "messages": len(sim.messages),
+        "messages": collected.count,
         "metrics": metrics.to_dict(),
     }
     return summary

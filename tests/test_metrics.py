@@ -167,3 +167,59 @@ def test_restitution_undefined_when_the_scenario_paused_mid_contact() -> None:
     res = mt.compute_metrics(mt.MetricsInputs(satellites={"sat1": a, "sat2": b}, wrenches={"sat1": wa, "sat2": wb}))
     assert len(res.collisions) == 1 and res.collisions[0].restitution is None
     assert math.isnan(res.flat()["collision0.restitution"])
+
+
+def test_collector_keeps_the_fields_of_the_messages() -> None:
+    """`MetricsCollector` (what `orbitemu simulate` keeps instead of the messages) against the messages of a short
+    simulated collision, field by field: stamps on the first satellite stamp, positions, velocities, forces,
+    flags, modes, counters, per-channel delays; message types the metrics do not use are counted, not kept."""
+    from services.interfaces import messages as m
+    from services.interfaces.lab import load_lab
+    from services.interfaces.scenario import load_scenario
+    from services.sim import Simulation
+
+    sc = load_scenario("collision")
+    sim = Simulation(sc, load_lab(sc.lab), scenario_name="collision", keep_messages=True)
+    c = mt.MetricsCollector()
+    sim.bus.taps.append(c.add)
+    sim.run(0.2, warmup_s=0.1)
+    sim.close()
+    msgs = sim.messages
+    assert c.count == len(msgs)
+    got = c.inputs()
+    sats = [x for _, x, _ in msgs if isinstance(x, m.SatelliteState)]
+    t0 = min(x.timestamp.to_ns() for x in sats)
+    for sid, s in got.satellites.items():
+        xs = [x for x in sats if x.sat_id == sid]
+        np.testing.assert_array_equal(s.t_s, [(x.timestamp.to_ns() - t0) * 1e-9 for x in xs])
+        np.testing.assert_array_equal(s.position_m, [[x.pose.position.x, x.pose.position.y, x.pose.position.z]
+                                                     for x in xs])
+        np.testing.assert_array_equal(s.velocity_mps[:, 1], [x.twist.linear.y for x in xs])
+        np.testing.assert_array_equal(s.applied_force_n[:, 0], [x.applied_wrench.force.x for x in xs])
+        np.testing.assert_array_equal(s.running, [x.run_state == "running" for x in xs])
+    robots = [x for _, x, _ in msgs if isinstance(x, m.RobotState)]
+    assert set(got.robots) == {x.robot_id for x in robots} == {"robot_1", "robot_2"}
+    for rid, r in got.robots.items():
+        xs = [x for x in robots if x.robot_id == rid]
+        assert r.sat_id == xs[-1].sat_id
+        np.testing.assert_array_equal(r.position_m[:, 2], [x.tcp_R.position.z for x in xs])
+        np.testing.assert_array_equal(r.velocity_mps[:, 0], [x.tcp_twist_R.linear.x for x in xs])
+        assert list(r.mode) == [x.mode for x in xs] and list(r.hold_reason) == [x.hold_reason for x in xs]
+        np.testing.assert_array_equal(r.latency_s, [x.latency_s for x in xs])
+        np.testing.assert_array_equal(r.cycle, [x.cycle for x in xs])
+        np.testing.assert_array_equal(r.overruns, [x.overruns for x in xs])
+    wrenches = [x for _, x, _ in msgs if isinstance(x, m.ContactWrench)]
+    for sid, w in got.wrenches.items():
+        xs = [x for x in wrenches if x.sat_id == sid]
+        np.testing.assert_array_equal(w.force_n[:, 2], [x.wrench.force.z for x in xs])
+        np.testing.assert_array_equal(w.faulty, [x.faulty for x in xs])
+    statuses = [x for _, x, _ in msgs if isinstance(x, m.ServiceStatus)]
+    assert set(got.statuses) == {f"{x.service}/{x.id}" for x in statuses}
+    for key, st in got.statuses.items():
+        xs = [x for x in statuses if f"{x.service}/{x.id}" == key]
+        np.testing.assert_array_equal(st.cycles, [x.cycles for x in xs])
+        np.testing.assert_array_equal(st.deadline_misses, [x.deadline_misses for x in xs])
+    for key, d in got.stamp_delays_s.items():
+        xs = [(t - x.timestamp.to_ns()) * 1e-9 for k, x, t in msgs if k == key]
+        np.testing.assert_array_equal(d, xs)
+    assert not any("/raw" in k or "/target" in k or "/status/" in k for k in got.stamp_delays_s)

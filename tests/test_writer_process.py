@@ -51,6 +51,8 @@ def test_same_bytes_as_the_in_process_writer(tmp_path: Path, messages: list) -> 
         w.add_metadata("orbitemu.simulate_metrics", {"x": "1.0"})
         w.close()
     assert child.parts == [b]
+    with pytest.raises(ValueError, match="closed"):  # as RecordingWriter
+        child.write_msg(*messages[0])
     assert a.read_bytes() == b.read_bytes()
     with open(b, "rb") as f:
         n = sum(1 for _ in make_reader(f).iter_messages())

@@ -22,6 +22,7 @@ Definitions (docs/recording.md):
 from __future__ import annotations
 
 import math
+from array import array
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -512,8 +513,112 @@ def _origin(groups: Iterable[tuple[Any, list[Any]]]) -> int:
     return best_sat if best_sat is not None else (best_any or 0)
 
 
-def _v(v: m.Vector3) -> tuple[float, float, float]:
-    return (v.x, v.y, v.z)
+class MetricsCollector:
+    """Builds `MetricsInputs` one message at a time, keeping only the numbers the metrics use, in flat arrays
+    (≈ 100 bytes per message instead of the message): a long simulation need not keep its messages.
+
+    Satellites, robots and wrenches are grouped by the ids in the messages; statuses by `service/id`.
+    """
+
+    _SAT, _ROBOT, _WRENCH = 10, 7, 4  # floats per sample: [p, v, applied force, running], [p, v, latency], [f, faulty]
+
+    def __init__(self) -> None:
+        self._stamps: dict[tuple[int, str], array[int]] = {}  # (kind, id) → stamps [ns]
+        self._floats: dict[tuple[int, str], array[float]] = {}
+        self._sat_ids: dict[str, str] = {}  # robot id → its satellite (the newest sample's)
+        self._modes: dict[str, list[str]] = {}
+        self._reasons: dict[str, list[str]] = {}
+        self._counters: dict[tuple[int, str], array[int]] = {}  # robot: (overruns, cycle); status: (cycles, ...)
+        self._delays: dict[str, array[int]] = {}
+        self._first_sat: int | None = None
+        self._first_robot: int | None = None
+        self.count = 0
+
+    def _series(self, kind: int, ident: str) -> tuple[array[int], array[float], array[int]]:
+        key = (kind, ident)
+        st = self._stamps.get(key)
+        if st is None:
+            st = self._stamps[key] = array("q")
+            self._floats[key] = array("d")
+            self._counters[key] = array("q")
+        return st, self._floats[key], self._counters[key]
+
+    def add(self, key: str, msg: msgspec.Struct, log_ns: int) -> None:
+        """Take one (key, typed message, log time [ns]); other message types are ignored."""
+        self.count += 1
+        typ = type(msg)
+        if typ is m.SatelliteState:
+            x: Any = msg
+            stamp, kind, ident = x.timestamp.to_ns(), 0, x.sat_id
+            p, v, f = x.pose.position, x.twist.linear, x.applied_wrench.force
+            st, fl, _ = self._series(kind, ident)
+            fl.extend((p.x, p.y, p.z, v.x, v.y, v.z, f.x, f.y, f.z, 1.0 if x.run_state == "running" else 0.0))
+            if self._first_sat is None or stamp < self._first_sat:
+                self._first_sat = stamp
+        elif typ is m.RobotState:
+            x = msg
+            stamp, kind, ident = x.timestamp.to_ns(), 1, x.robot_id
+            p, v = x.tcp_R.position, x.tcp_twist_R.linear
+            st, fl, cnt = self._series(kind, ident)
+            fl.extend((p.x, p.y, p.z, v.x, v.y, v.z, x.latency_s))
+            cnt.extend((x.overruns, x.cycle))
+            self._modes.setdefault(ident, []).append(x.mode)
+            self._reasons.setdefault(ident, []).append(x.hold_reason)
+            self._sat_ids[ident] = x.sat_id
+            if self._first_robot is None or stamp < self._first_robot:
+                self._first_robot = stamp
+        elif typ is m.ContactWrench:
+            x = msg
+            stamp, kind, ident = x.timestamp.to_ns(), 2, x.sat_id
+            f = x.wrench.force
+            st, fl, _ = self._series(kind, ident)
+            fl.extend((f.x, f.y, f.z, 1.0 if x.faulty else 0.0))
+        elif typ is m.ServiceStatus:
+            x = msg
+            st, fl, cnt = self._series(3, f"{x.service}/{x.id}")
+            st.append(x.timestamp.to_ns())
+            fl.append(x.max_lateness_s)
+            cnt.extend((x.cycles, x.overruns, x.deadline_misses))
+            return
+        else:
+            return
+        st.append(stamp)
+        d = self._delays.get(key)
+        if d is None:
+            d = self._delays[key] = array("q")
+        d.append(log_ns - stamp)
+
+    def inputs(self, t0_ns: int | None = None, expected_restitution: float | None = None) -> MetricsInputs:
+        """The arrays so far. Time stamps become seconds since `t0_ns` (default: the earliest SatelliteState
+        stamp, else the earliest RobotState stamp)."""
+        if t0_ns is None:
+            t0_ns = self._first_sat if self._first_sat is not None else (self._first_robot or 0)
+        out = MetricsInputs(expected_restitution=expected_restitution)
+        for (kind, ident), st in self._stamps.items():
+            t = (np.array(st, dtype=np.int64) - t0_ns) * 1e-9
+            fl = np.array(self._floats[(kind, ident)], dtype=float)
+            cnt = np.array(self._counters[(kind, ident)], dtype=np.int64)
+            if kind == 0:
+                fl = fl.reshape(-1, self._SAT)
+                out.satellites[ident] = SatSeries(t_s=t, position_m=fl[:, 0:3], velocity_mps=fl[:, 3:6],
+                                                  applied_force_n=fl[:, 6:9], running=fl[:, 9] != 0.0)
+            elif kind == 1:
+                fl, cnt = fl.reshape(-1, self._ROBOT), cnt.reshape(-1, 2)
+                out.robots[ident] = RobotSeries(
+                    sat_id=self._sat_ids[ident], t_s=t, position_m=fl[:, 0:3], velocity_mps=fl[:, 3:6],
+                    mode=np.array(self._modes[ident], dtype=object),
+                    hold_reason=np.array(self._reasons[ident], dtype=object),
+                    latency_s=fl[:, 6], overruns=cnt[:, 0], cycle=cnt[:, 1],
+                )
+            elif kind == 2:
+                fl = fl.reshape(-1, self._WRENCH)
+                out.wrenches[ident] = WrenchSeries(t_s=t, force_n=fl[:, 0:3], faulty=fl[:, 3] != 0.0)
+            else:
+                cnt = cnt.reshape(-1, 3)
+                out.statuses[ident] = StatusSeries(t_s=t, cycles=cnt[:, 0], overruns=cnt[:, 1], max_lateness_s=fl,
+                                                   deadline_misses=cnt[:, 2])
+        out.stamp_delays_s = {k: np.array(v, dtype=float) * 1e-9 for k, v in self._delays.items()}
+        return out
 
 
 def inputs_from_messages(
@@ -521,73 +626,12 @@ def inputs_from_messages(
     t0_ns: int | None = None,
     expected_restitution: float | None = None,
 ) -> MetricsInputs:
-    """`MetricsInputs` from (key, typed message, log time [ns]) triples — a recording's or a simulation's.
-
-    Satellites, robots and wrenches are grouped by their ids in the messages; statuses by `service/id`.
-    Time stamps become seconds since `t0_ns` (default: the earliest SatelliteState stamp).
-    """
-    sats: dict[str, list[m.SatelliteState]] = {}
-    robots: dict[str, list[m.RobotState]] = {}
-    wrenches: dict[str, list[m.ContactWrench]] = {}
-    statuses: dict[str, list[m.ServiceStatus]] = {}
-    delays: dict[str, list[int]] = {}
+    """`MetricsInputs` from (key, typed message, log time [ns]) triples — a recording's or a simulation's
+    (`MetricsCollector` over them)."""
+    c = MetricsCollector()
     for key, msg, log_ns in items:
-        if isinstance(msg, m.SatelliteState):
-            sats.setdefault(msg.sat_id, []).append(msg)
-        elif isinstance(msg, m.RobotState):
-            robots.setdefault(msg.robot_id, []).append(msg)
-        elif isinstance(msg, m.ContactWrench):
-            wrenches.setdefault(msg.sat_id, []).append(msg)
-        elif isinstance(msg, m.ServiceStatus):
-            statuses.setdefault(f"{msg.service}/{msg.id}", []).append(msg)
-            continue
-        else:
-            continue
-        delays.setdefault(key, []).append(log_ns - msg.timestamp.to_ns())
-    if t0_ns is None:
-        t0_ns = _origin([(m.SatelliteState, [x for v in sats.values() for x in v]),
-                         (None, [x for v in robots.values() for x in v])])
-
-    def ts(msgs: list[Any]) -> np.ndarray:
-        return (np.array([x.timestamp.to_ns() for x in msgs], dtype=np.int64) - t0_ns) * 1e-9
-
-    out = MetricsInputs(expected_restitution=expected_restitution)
-    for sid, xs in sats.items():
-        out.satellites[sid] = SatSeries(
-            t_s=ts(xs),
-            position_m=np.array([_v(x.pose.position) for x in xs], dtype=float).reshape(-1, 3),
-            velocity_mps=np.array([_v(x.twist.linear) for x in xs], dtype=float).reshape(-1, 3),
-            applied_force_n=np.array([_v(x.applied_wrench.force) for x in xs], dtype=float).reshape(-1, 3),
-            running=np.array([x.run_state == "running" for x in xs], dtype=bool),
-        )
-    for rid, rs in robots.items():
-        out.robots[rid] = RobotSeries(
-            sat_id=rs[-1].sat_id,
-            t_s=ts(rs),
-            position_m=np.array([_v(x.tcp_R.position) for x in rs], dtype=float).reshape(-1, 3),
-            velocity_mps=np.array([_v(x.tcp_twist_R.linear) for x in rs], dtype=float).reshape(-1, 3),
-            mode=np.array([x.mode for x in rs], dtype=object),
-            hold_reason=np.array([x.hold_reason for x in rs], dtype=object),
-            latency_s=np.array([x.latency_s for x in rs], dtype=float),
-            overruns=np.array([x.overruns for x in rs], dtype=np.int64),
-            cycle=np.array([x.cycle for x in rs], dtype=np.int64),
-        )
-    for sid, ws in wrenches.items():
-        out.wrenches[sid] = WrenchSeries(
-            t_s=ts(ws),
-            force_n=np.array([_v(x.wrench.force) for x in ws], dtype=float).reshape(-1, 3),
-            faulty=np.array([x.faulty for x in ws], dtype=bool),
-        )
-    for k, ss in statuses.items():
-        out.statuses[k] = StatusSeries(
-            t_s=ts(ss),
-            cycles=np.array([x.cycles for x in ss], dtype=np.int64),
-            overruns=np.array([x.overruns for x in ss], dtype=np.int64),
-            max_lateness_s=np.array([x.max_lateness_s for x in ss], dtype=float),
-            deadline_misses=np.array([x.deadline_misses for x in ss], dtype=np.int64),
-        )
-    out.stamp_delays_s = {k: np.array(v, dtype=float) * 1e-9 for k, v in delays.items()}
-    return out
+        c.add(key, msg, log_ns)
+    return c.inputs(t0_ns, expected_restitution)
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
 import struct
 import subprocess
 import sys
@@ -110,6 +111,8 @@ class WriterProcess:
     def write_msg(self, key: str, msg: msgspec.Struct, log_time_ns: int) -> None:
         """Queue a typed message (publish time = `msg.timestamp`, log time if it has none), as
         `RecordingWriter.write_msg`."""
+        if self._closed:
+            raise ValueError(f"{self.path}: writer is closed")
         stamp = getattr(msg, "timestamp", None)
         pub = stamp.to_ns() if isinstance(stamp, m.Time) else log_time_ns
         self._batch.append((key, codec.encode(msg), log_time_ns, pub))
@@ -125,6 +128,8 @@ class WriterProcess:
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         """Add a metadata record (after every message queued so far)."""
+        if self._closed:
+            raise ValueError(f"{self.path}: writer is closed")
         self.flush()
         self._send(["meta", name, {str(k): str(v) for k, v in data.items()}])
 
@@ -210,5 +215,8 @@ def serve(inp: IO[bytes], out: IO[bytes]) -> int:
 
 
 if __name__ == "__main__":
+    # Ctrl-C reaches the whole process group: the parent decides (abort = end of input), the child never stops
+    # in the middle of a record; it finishes the file once its input ends.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     sys.exit(serve(sys.stdin.buffer, sys.stdout.buffer))
