@@ -39,6 +39,7 @@ import viser
 import zenoh
 
 from dashboard import mapping as mp
+from dashboard.estop import EStopLatch
 from services.core.frames import se3
 from services.interfaces import codec
 from services.interfaces.convert import vec
@@ -317,9 +318,8 @@ class Dashboard:
         self.samplers: dict[str, Sampler] = {}
         self._alive_events: deque[tuple[str, str, bool, float]] = deque(maxlen=1024)
         bus.on_alive_change(lambda s, i, up: self._alive_events.append((s, i, up, _now_s())))
-        self.estop_pub = bus.publisher(keys.estop)
+        self.estop = EStopLatch(bus.publisher(keys.estop))
         self.status_pub = bus.publisher(keys.status(SERVICE, IDENT))
-        self.estop_latched = False
 
         # Render-loop statistics (shown in the dashboard's own health row and status).
         self.frames = 0
@@ -568,18 +568,14 @@ class Dashboard:
             log.error("cannot show scenario", extra={"scenario": name, "error": str(err)})
 
     def engage_estop(self) -> None:
-        """Publish the latched e-stop (always sent: stopping needs no peer). Re-published at 2 Hz while latched."""
-        self.estop_latched = True
-        self.estop_pub.put(EStop(timestamp=Time.from_ns(time.time_ns()), engaged=True, source="dashboard",
-                                 reason="operator e-stop button"))
+        """Publish the latched e-stop (re-published at 2 Hz while latched) and show it."""
+        self.estop.engage()
         self.estop_md.content = "E-stop: **ENGAGED** (dashboard) — robots hold until released"
         log.warning("e-stop engaged from the dashboard")
 
     def release_estop(self) -> None:
-        """Publish the e-stop release (once; a lost release leaves the robots holding — the safe side)."""
-        self.estop_latched = False
-        self.estop_pub.put(EStop(timestamp=Time.from_ns(time.time_ns()), engaged=False, source="dashboard",
-                                 reason="operator release"))
+        """Publish the e-stop release and show it."""
+        self.estop.release()
         self.estop_md.content = "E-stop: **released** (dashboard)"
         log.info("e-stop released from the dashboard")
 
@@ -868,11 +864,9 @@ class Dashboard:
         content = mp.health_html(rows)
         if content != self.health_html.content:
             self.health_html.content = content
-        if self.estop_latched:  # keep the latch visible to late joiners and lossy links
-            self.estop_pub.put(EStop(timestamp=Time.from_ns(time.time_ns()), engaged=True, source="dashboard",
-                                     reason="operator e-stop button (latched)"))
+        self.estop.republish()  # keep the latch visible to late joiners and lossy links
         latest = self.estop_latest.get()
-        if latest is not None and not self.estop_latched:
+        if latest is not None and not self.estop.latched:
             e = latest.msg
             text = (f"E-stop: **ENGAGED** by {e.source or '?'} ({e.reason})" if e.engaged
                     else f"E-stop: **released** ({e.source or '?'})")

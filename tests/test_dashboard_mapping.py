@@ -19,6 +19,7 @@ from services.interfaces.convert import pose_msg
 from services.interfaces.lab import load_lab
 from services.interfaces.messages import (
     ContactWrench,
+    EStop,
     Pose,
     Quaternion,
     RawWrench,
@@ -428,3 +429,41 @@ def test_health_html_marks_every_row() -> None:
     assert 'data-service="ods/ods" data-health="alive"' in doc
     assert 'data-service="controller/r&lt;1&gt;" data-health="missing"' in doc
     assert mp.HEALTH_COLOURS[mp.ALIVE] in doc
+
+
+def test_estop_release_is_never_followed_by_a_latched_republish() -> None:
+    """The render thread re-publishes a latched e-stop while the operator releases it on another thread: after
+    the release nothing engaged may reach the bus (the controllers would latch again). A publisher slower for
+    the re-publishes (3 ms per put, a congested link) than for the release makes the race wide."""
+    import threading
+    import time
+
+    from dashboard.estop import EStopLatch
+
+    class SlowPublisher:
+        def __init__(self) -> None:
+            self.sent: list[bool] = []
+
+        def put(self, msg: EStop) -> None:
+            time.sleep(0.003 if msg.engaged else 0.0001)
+            self.sent.append(msg.engaged)
+
+    for _ in range(20):
+        pub = SlowPublisher()
+        latch = EStopLatch(pub)
+        latch.engage()
+        stop = threading.Event()
+
+        def render_loop(latch: EStopLatch = latch, stop: threading.Event = stop) -> None:
+            while not stop.is_set():
+                latch.republish()
+
+        t = threading.Thread(target=render_loop)
+        t.start()
+        time.sleep(0.005)
+        latch.release()
+        n = len(pub.sent)
+        time.sleep(0.005)
+        stop.set()
+        t.join()
+        assert pub.sent[n - 1] is False and pub.sent[n:] == [] and not latch.latched
