@@ -141,6 +141,8 @@ def quat_rotation(x: float, y: float, z: float, w: float) -> Mat3:
     numpy's, as in `se3`; the matrix is Eigen's formula)."""
     q = np.array((x, y, z, w))
     n = math.sqrt(q.dot(q))  # = np.linalg.norm(q)
+    if n == 0.0:  # numpy's 0/0: NaN, as `se3` gives (never a ZeroDivisionError on a malformed message)
+        return (math.nan,) * 9  # type: ignore[return-value]
     x, y, z, w = x / n, y / n, z / n, w / n
     tx, ty, tz = 2.0 * x, 2.0 * y, 2.0 * z
     twx, twy, twz = tx * w, ty * w, tz * w

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
-from services.core.frames import quat_of_rotation, quat_rotation, se3
+from services.core.frames import quat_of_rotation, quat_rotation
 from services.interfaces.messages import Pose, Quaternion, Twist, Vector3, Wrench
 
 
@@ -29,9 +29,10 @@ def pose_msg_xyzw(position: np.ndarray, orientation_xyzw: np.ndarray) -> Pose:
 
 
 def pose_se3(pose: Pose) -> pin.SE3:
-    """Pose → SE3 (quaternion normalised)."""
-    o = pose.orientation
-    return se3(vec(pose.position), (o.x, o.y, o.z, o.w))
+    """Pose → SE3 (quaternion normalised): `se3(position, orientation)` bit for bit (`quat_rotation` is its
+    rotation), without the quaternion object (a controller builds one per cycle)."""
+    o, p = pose.orientation, pose.position
+    return pin.SE3(np.array(quat_rotation(o.x, o.y, o.z, o.w)).reshape(3, 3), np.array((p.x, p.y, p.z)))
 
 
 def _floats(v: object) -> list[float]:
