@@ -255,6 +255,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, FileNotFoundError, FileExistsError, ValueError, KeyError) as err:
         print(f"orbitemu simulate: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        saved = f"; {args.out} holds what was simulated (a complete file)" if args.out else ""
+        print(f"\norbitemu simulate: interrupted{saved}", file=sys.stderr)
+        return 130
     import json
 
     if args.json:

@@ -174,3 +174,42 @@ def test_bad_duration_is_rejected() -> None:
     """A clear error, not a traceback."""
     assert main(["collision", "--duration", "-1", "--no-progress"]) == 2
     assert main(["no_such_scenario", "--duration", "1", "--no-progress"]) == 2
+
+
+def test_ctrl_c_leaves_a_complete_recording(tmp_path: Path) -> None:
+    """Ctrl-C (SIGINT to the process group, as a terminal sends it) during `orbitemu simulate --out`: exit 130 with
+    a message, no traceback; the recording is a finished mcap (summary, statistics) with what was simulated, and
+    the writer process is gone. Synchronised on the file growing, every wait bounded."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from mcap.reader import make_reader
+
+    out = tmp_path / "run.mcap"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "simulate", "collision", "--duration", "600", "--out", str(out),
+         "--no-progress"], cwd=Path(__file__).resolve().parents[1], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+    try:
+        deadline = time.monotonic() + 60.0
+        while not (out.exists() and out.stat().st_size > 1_000_000):  # chunks of simulated messages on disk
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline, "the recording did not grow"
+            time.sleep(0.05)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 130, err.decode()
+    assert "interrupted" in err.decode() and "Traceback" not in err.decode()
+    with out.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None and summary.statistics.message_count > 1000
+    with pytest.raises(ProcessLookupError):  # the whole group, the writer process included, has ended
+        os.killpg(proc.pid, 0)
