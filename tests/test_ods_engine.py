@@ -233,3 +233,23 @@ def test_duplicate_ids_rejected() -> None:
     """Truth: ids name the satellites' keys, so they must be unique."""
     with pytest.raises(ValueError, match="unique"):
         OdsEngine([_spec(), _spec()], OMEGA, STEP_S)
+
+
+def test_rows_are_the_snapshot_and_the_rate_in_R_is_C_times_the_relative_rate() -> None:
+    """`rows()` (what the ODS publishes) carries the snapshot's numbers exactly, and the body rate in R axes is
+    ℂ·ω_rel (numpy's matmul, to rounding) for tumbling, pushed satellites."""
+    qa = np.array([0.1, 0.2, 0.3, 0.9]) / np.linalg.norm([0.1, 0.2, 0.3, 0.9])
+    specs = [_spec("a", position=(1.0, 0.0, 0.0), q=tuple(qa.tolist()), rate=(0.01, -0.02, 0.03)),
+             _spec("b", mass_kg=3.0, velocity=(0.0, 0.01, 0.0), q=(0.5, -0.5, 0.5, 0.5), rate=(0.2, 0.0, -0.1))]
+    engine = OdsEngine(specs, mean_motion(400e3), STEP_S)
+    rng = np.random.default_rng(2)
+    for _ in range(200):
+        engine.step(rng.normal(size=(2, 3)), rng.normal(size=(2, 3)) * 0.01)
+    snap, rows = engine.snapshot(), engine.rows()
+    for i, (p, v, q, w) in enumerate(rows):
+        assert p == snap.position[i].tolist() and v == snap.velocity[i].tolist()
+        assert q == snap.orientation_xyzw[i].tolist() and w == snap.angular_velocity_R[i].tolist()
+    C = engine._attitude.rotation_R_body  # body → R
+    expected = np.einsum("nij,nj->ni", C, snap.angular_velocity_body)
+    np.testing.assert_allclose(snap.angular_velocity_R, expected, rtol=0, atol=1e-15)
+    assert np.abs(snap.angular_velocity_R).max() > 0.01  # the satellites do tumble

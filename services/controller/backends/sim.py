@@ -118,7 +118,7 @@ class SimRobot(RobotBackend):
         """
         if self._closed:
             raise RuntimeError("SimRobot is closed")
-        q_set = np.asarray(q_set, dtype=float)
+        q_set = np.array(q_set, dtype=float)  # our own contiguous, writable copy: one compiled signature
         p = self.params
         if q_set.shape != self.q.shape or not all_finite(q_set):
             self._stop(f"invalid set-point {q_set!r}")
@@ -141,7 +141,7 @@ class SimRobot(RobotBackend):
                     self.advance(period_s)
                     return
             self._v_set = v_set
-            self.q_set = q_set.copy()
+            self.q_set = q_set
             self._holding = False
         self.advance(period_s)
 
