@@ -22,8 +22,8 @@ from services.runtime.service import LogfmtFormatter, ServiceConfig
 
 
 def test_loop_counts_an_overrun_and_skips_instead_of_bursting() -> None:
-    """A 40 ms stall in a 200 Hz loop: counted as overrun, the missed slots skipped (no burst of catch-up
-    ticks afterwards: the ticks after the stall stay ≥ 0.8 period apart)."""
+    """A 40 ms stall in a 200 Hz loop: the missed slots skipped, no burst of catch-up ticks afterwards (the ticks
+    after the stall stay a period apart, to the loop's own measured lateness)."""
     loop = FixedRateLoop(200.0)
     stop = threading.Event()
     ticks: list[int] = []
@@ -43,7 +43,11 @@ def test_loop_counts_an_overrun_and_skips_instead_of_bursting() -> None:
     assert loop.stats.skipped >= 5  # 40 ms = 8 periods of 5 ms
     assert loop.stats.max_tick_s >= 0.039
     after = [b - a for a, b in itertools.pairwise(ticks[10:21])]
-    assert min(after) >= 0.8 * loop.period_ns or loop.stats.overruns > 0
+    # A burst would put ticks back to back (µs apart). Without one, two ticks are a period apart less the
+    # lateness of the second (scheduling jitter on a busy machine, as the loop itself measured it, at most half a
+    # period here), less 0.2 ms of timer granularity.
+    jitter = min(loop.stats.max_lateness_s * 1e9, 0.5 * loop.period_ns)
+    assert min(after) >= loop.period_ns - jitter - 0.2e6, (after, loop.stats)
 
 
 def test_loop_phase_sits_on_the_wall_clock_grid() -> None:

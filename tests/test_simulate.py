@@ -213,3 +213,56 @@ def test_ctrl_c_leaves_a_complete_recording(tmp_path: Path) -> None:
     assert summary is not None and summary.statistics is not None and summary.statistics.message_count > 1000
     with pytest.raises(ProcessLookupError):  # the whole group, the writer process included, has ended
         os.killpg(proc.pid, 0)
+
+
+def _stalled_collision(stall_s: float, after_contact_s: float = 0.008) -> Simulation:
+    """The collision with both sensors silent (no reading, no contact packet) for `stall_s` of clock time,
+    starting `after_contact_s` into the contact: a sensor process stalled live."""
+    sc = load_scenario("collision")
+    sim = Simulation(sc, load_lab(sc.lab), scenario_name="collision", keep_messages=True)
+    t_contact = 2.502  # first contact force, seconds after the start (deterministic: the unstalled run's)
+    lo, hi = t_contact + after_contact_s, t_contact + after_contact_s + stall_s
+    for node in sim.sensors.values():
+        def tick(now_ns: int, orig=node.tick) -> None:  # type: ignore[no-untyped-def]
+            started = sim.started_at_ns
+            if started is not None and lo <= (now_ns - started) * 1e-9 < hi:
+                return
+            orig(now_ns)
+        node.tick = tick  # type: ignore[method-assign]
+    sim.run(7.0)
+    sim.close()
+    return sim
+
+
+def _vx(sim: Simulation, sat: str, t_scn: float) -> float:
+    return next(m.twist.linear.x for k, m, _ in sim.messages if k == f"emu/sat/{sat}/state"
+                and m.run_state == "running" and m.scenario_time_s >= t_scn)
+
+
+def test_a_sensor_stall_in_contact_stops_the_scenario_clock_not_the_physics() -> None:
+    """Truth: the restitution of the unstalled run (0.19, the scenario's e = 0.2 at this resolution). A 0.3 s stall
+    of both sensors in the middle of the contact: the ODS waits with its scenario clock standing still (it lags
+    the clock by the stall, no steps slipped, no catch-up), then the contact goes on from the same state, so the
+    restitution is the unstalled one to 1e-6. (Integrating on without the packets let the mockups interpenetrate:
+    e = 286.)"""
+    ref = run("collision", 7.0)
+    e_ref = -(_vx(ref, "sat1", 6.0) - _vx(ref, "sat2", 6.0)) / (_vx(ref, "sat1", 1.0) - _vx(ref, "sat2", 1.0))
+    sim = _stalled_collision(0.3)
+    e = -(_vx(sim, "sat1", 6.0) - _vx(sim, "sat2", 6.0)) / (_vx(sim, "sat1", 1.0) - _vx(sim, "sat2", 1.0))
+    assert abs(e_ref - 0.2) < 0.02 and abs(e - e_ref) < 1e-6, (e, e_ref)
+    assert sim.ods.packet_timeouts == 0 and sim.ods.slipped_steps == 0 and sim.ods.run_state == "running"
+    assert sim.ods.contact_wait_s == pytest.approx(0.3, abs=0.004)
+    lag = (sim.clock.now_ns() - sim.started_at_ns) * 1e-9 - sim.ods.engine.time_s  # type: ignore[operator]
+    assert lag == pytest.approx(0.3, abs=0.004)
+
+
+def test_a_long_sensor_stall_in_contact_pauses_the_scenario() -> None:
+    """Silent sensors for longer than the ODS waits (PACKET_WAIT_S): the scenario pauses with the reason; the
+    satellites never move faster than they approached (nothing thrown apart)."""
+    from services.ods.node import PACKET_WAIT_S
+
+    sim = _stalled_collision(PACKET_WAIT_S + 0.5)
+    assert sim.ods.run_state == "paused" and "contact packets late" in sim.ods.pause_reason
+    assert sim.ods.packet_timeouts == 1
+    speeds = [abs(m.twist.linear.x) for k, m, _ in sim.messages if k.endswith("/state") and k.startswith("emu/sat/")]
+    assert max(speeds) <= 0.0401, max(speeds)  # the approach speed is 0.04 m/s each

@@ -43,9 +43,13 @@ log = logging.getLogger("orbitemu.ods")
 
 #: How long after the last non-zero wrench the ODS keeps publishing every tick (contact/push in progress) [s].
 ACTIVE_WRENCH_HOLD_S = 0.2
-#: While an emulated contact is in progress, the ODS waits this long [s, bus clock] for the impulse packet of
-#: the interval it is about to integrate before going on without it (then counted as a packet timeout).
-PACKET_WAIT_S = 0.2
+#: While an emulated contact is in progress, the ODS waits up to this long [s, bus clock] for the impulse packet
+#: of the interval it is about to integrate; the scenario clock stands still meanwhile. Longer than the 1 s
+#: liveliness lease, so a sensor that is gone pauses the run as a lost peer first; a sensor alive but silent for
+#: this long pauses it too ("contact packets late"). Never integrated on without the packet: the mockups would
+#: interpenetrate unopposed and the next packet's force would throw them apart (measured in simulation: a 0.3 s
+#: sensor stall with the former 0.2 s limit gave a restitution of 286 instead of 0.2).
+PACKET_WAIT_S = 1.5
 #: Largest number of integration steps one tick may do to catch up with the clock (beyond: time slips, counted).
 MAX_CATCHUP_STEPS = 200
 
@@ -140,6 +144,7 @@ class OdsNode(Node):
         self._wrench_stamp: list[Time | None] = [None] * n
         self._in_contact = [False] * n
         self._wait_since_ns: int | None = None
+        self.contact_wait_s = 0.0  # scenario-clock standstill waiting for contact packets [s]
         self.packet_timeouts = 0
         self.slipped_steps = 0
         self.lost_peer_events = 0
@@ -305,23 +310,27 @@ class OdsNode(Node):
         """During an emulated contact, hold the integration at t0 until the next packet arrived (bounded).
 
         Packets of one contact are contiguous, so "in contact and nothing queued" means the next one is on its
-        way; a queued packet that starts later is the gap before first touch, not a late packet.
+        way; a queued packet that starts later is the gap before first touch, not a late packet. While waiting the
+        scenario clock stands still (its origin is re-based on every waiting tick), so a late packet never leads to
+        a catch-up jump of the satellites; past `PACKET_WAIT_S` the scenario pauses.
         """
         waiting = [i for i, c in enumerate(self._in_contact) if c and not self.packets.queued(i)]
         if not waiting:
-            self._wait_since_ns = None
+            if self._wait_since_ns is not None:  # the packet came
+                self.contact_wait_s += (now_ns - self._wait_since_ns) * 1e-9
+                self._wait_since_ns = None
             return False
         if self._wait_since_ns is None:
             self._wait_since_ns = now_ns
         if now_ns - self._wait_since_ns <= PACKET_WAIT_S * 1e9:
+            # the scenario clock stands still: scenario time "now" stays the step reached (no catch-up later)
+            self._origin_ns = now_ns - self._steps_done * self.step_ns
             return True
         self.packet_timeouts += 1
         late = [self.engine.ids[i] for i in waiting]
-        log.warning("contact packet late: going on without it", extra={"scenario_time_s": t0, "satellites": late})
-        for i in waiting:
-            self._in_contact[i] = False
         self._wait_since_ns = None
-        return False
+        self._pause(f"contact packets late for {', '.join(late)} (waited {PACKET_WAIT_S:g} s)")
+        return True
 
     def _publish(self, now_ns: int) -> None:
         stamp = Time.from_ns(now_ns)
@@ -353,6 +362,7 @@ class OdsNode(Node):
         details["wrench_accepted"] = self.wrenches.accepted
         details["contact_packets"] = self.packets.applied
         details["contact_packet_timeouts"] = self.packet_timeouts
+        details["contact_wait_s"] = round(self.contact_wait_s, 6)
         details["contact_packets_late"] = self.packets.late
         missing = self.missing_peers()
         if missing:
