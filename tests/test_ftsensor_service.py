@@ -177,11 +177,13 @@ def test_can_fault_marks_the_wrench_faulty_within_one_poll() -> None:
             t = time.time_ns()
             inject()
             wait_until(lambda t=t: any(m.faulty for _, m in tap.of("emu/sat/sat1/wrench", t)), 2, "a faulty wrench")
-            first_bad = min(ts for ts, m in tap.of("emu/sat/sat1/wrench", t) if m.faulty)
-            good_after = [ts for ts, m in tap.of("emu/sat/sat1/wrench", t) if not m.faulty and ts < first_bad]
+            # by the node's own stamps (when it published), not this tap's receive times (its scheduling)
+            got = [(m.timestamp.to_ns(), m) for _, m in tap.of("emu/sat/sat1/wrench", t)]
+            first_bad = min(ts for ts, m in got if m.faulty)
+            good_after = [ts for ts, m in got if not m.faulty and t <= ts < first_bad]
             # at most the one poll that was already in flight is published healthy
             assert len(good_after) <= 2, len(good_after)
-            assert first_bad - t < 3 * period_ns + 20e6  # one poll period plus transport/scheduling slack
+            assert first_bad - t < 3 * period_ns + 20e6  # one poll period plus scheduling slack
             bad = [m for _, m in tap.of("emu/sat/sat1/wrench", t) if m.faulty]
             assert all(np.allclose(force(m), 0.0) for m in bad) and bad[0].fault
             clear()
