@@ -92,3 +92,17 @@ def test_an_abort_leaves_a_complete_file(tmp_path: Path, messages: list) -> None
         assert reader.get_summary() is not None  # footer and summary written: a finished file
         topics = [ch.topic for _, ch, _ in reader.iter_messages() if "/tf/" not in ch.topic]
     assert topics == [k for k, _, _ in sent]
+
+
+def test_the_pipe_to_the_child_holds_several_batches(tmp_path: Path) -> None:
+    """Linux's default 64 KiB pipe made each ≈ 300 KB batch wait for the child to drain it; the writer grows it
+    (to 1 MiB, or 256 KiB where `fs.pipe-max-size` is lower)."""
+    fcntl = pytest.importorskip("fcntl")
+    if not hasattr(fcntl, "F_GETPIPE_SZ"):
+        pytest.skip("no F_GETPIPE_SZ on this platform")
+    w = WriterProcess(tmp_path / "p.mcap")
+    try:
+        assert w._proc.stdin is not None
+        assert fcntl.fcntl(w._proc.stdin.fileno(), fcntl.F_GETPIPE_SZ) >= 1 << 18
+    finally:
+        w.close()

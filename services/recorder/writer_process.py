@@ -14,6 +14,7 @@ finishes the file, so what was written is a valid recording.
 
 from __future__ import annotations
 
+import fcntl
 import logging
 import os
 import signal
@@ -45,6 +46,20 @@ def _write_frame(stream: IO[bytes], body: object) -> None:
     stream.write(_HEADER.pack(len(data)) + data)
 
 
+def _grow_pipe(stream: IO[bytes] | None) -> None:
+    """Give the pipe to the child room for several batches (Linux: up to `fs.pipe-max-size`, 1 MiB by default;
+    the default 64 KiB made every batch's write wait for the child to drain it). Best effort."""
+    set_size = getattr(fcntl, "F_SETPIPE_SZ", None)
+    if stream is None or set_size is None:
+        return
+    for size in (1 << 20, 1 << 18):
+        try:
+            fcntl.fcntl(stream.fileno(), set_size, size)
+            return
+        except OSError:  # above the system's limit: try smaller, else keep the default
+            continue
+
+
 def _read_frame(stream: IO[bytes]) -> Any:
     """One frame's body, or None at end of input."""
     head = stream.read(_HEADER.size)
@@ -72,6 +87,7 @@ class WriterProcess:
             [sys.executable, "-m", "services.recorder.writer_process"],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._err, env=env,
         )
+        _grow_pipe(self._proc.stdin)
         self._batch: list[tuple[str, bytes, int, int]] = []
         self._closed = False
         self.message_count = 0
