@@ -47,6 +47,57 @@ GRACE_S = 5.0
 RT_PRIORITY_OFFSET = {"controller": 0, "ods": -1, "ftsensor": -2}
 
 
+#: `--rt-priority auto`: the priority used where SCHED_FIFO is permitted (the systemd units' value).
+RT_AUTO_PRIORITY = 50
+RT_AUTO = -1
+
+
+def rt_priority_arg(text: str) -> int:
+    """`--rt-priority`: "auto" (→ `RT_AUTO`), 0 (off) or a SCHED_FIFO priority 1–99."""
+    if text.strip().lower() == "auto":
+        return RT_AUTO
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected auto, 0 or a priority 1-99") from None
+    if not 0 <= value <= 99:
+        raise argparse.ArgumentTypeError(f"{value}: expected auto, 0 or a priority 1-99")
+    return value
+
+
+def rt_permitted(priority: int) -> bool:
+    """True if this process may run a thread under SCHED_FIFO at `priority`: tried on the calling thread and
+    undone at once (root, CAP_SYS_NICE, or an RLIMIT_RTPRIO ≥ priority)."""
+    if not hasattr(os, "sched_setscheduler"):
+        return False
+    try:
+        policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError:
+        return False
+    os.sched_setscheduler(0, policy, param)  # back to what it was (lowering is always allowed)
+    return True
+
+
+def resolve_rt_priority(requested: int) -> int:
+    """The priority `up` passes on: `auto` becomes `RT_AUTO_PRIORITY` where permitted, else 0 with a warning —
+    on a busy 2-core machine normal scheduling misses ≈ 10 % of the controllers' deadlines, SCHED_FIFO ≈ 0.1 %.
+    Not the default: real-time services leave a browser on the same 2-core machine (the demo's dashboard) too
+    little CPU — the dashboard's browser test took 80–133 s instead of 27–49 s."""
+    if requested == 0:
+        log.info("normal scheduling: the 500 Hz loops share the CPU with everything else on this machine (on a busy "
+                 "2-core one they miss ~10 % of their deadlines); --rt-priority auto for SCHED_FIFO where permitted")
+    if requested != RT_AUTO:
+        return requested
+    if rt_permitted(RT_AUTO_PRIORITY):
+        log.info("real-time scheduling", extra={"controllers": RT_AUTO_PRIORITY, "ods": RT_AUTO_PRIORITY - 1,
+                                                "ftsensors": RT_AUTO_PRIORITY - 2})
+        return RT_AUTO_PRIORITY
+    log.warning("SCHED_FIFO not permitted for this user: the 500 Hz loops run with normal scheduling and will miss "
+                "deadlines on a busy machine (run as root, give CAP_SYS_NICE, or set an rtprio limit; see README)")
+    return 0
+
+
 def free_port() -> int:
     """A free TCP port on loopback (bound and released; a race is possible but harmless: zenoh then fails loudly)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -299,12 +350,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--log-level", default="info", help="log level of every service")
     p.add_argument("--log-dir", default="", help="also write each service's log to DIR/NAME.log")
     p.add_argument("--quiet", action="store_true", help="do not echo the services' logs")
-    p.add_argument("--rt-priority", type=int, default=0, metavar="1-99",
-                   help="SCHED_FIFO priority for the 500 Hz loops (ods, controllers, sensors); needs root; 0 = off")
+    p.add_argument("--rt-priority", type=rt_priority_arg, default=0, metavar="auto|0|1-99",
+                   help="SCHED_FIFO priority of the 500 Hz loops (controllers N, ODS N-1, sensors N-2) with locked "
+                        f"memory; auto: {RT_AUTO_PRIORITY} where this user may (root, CAP_SYS_NICE or an "
+                        "RLIMIT_RTPRIO), else normal scheduling; 0 (default) = normal scheduling")
     p.add_argument("--time-driven", action="store_true",
                    help="the ODS and controllers tick only at their fixed phase, never early on arriving data")
     args = p.parse_args(argv)
     setup_logging("supervisor", "up", "info")
+    args.rt_priority = resolve_rt_priority(args.rt_priority)
     try:
         sup = Supervisor(args)
     except (ConfigError, FileNotFoundError, ValueError) as err:

@@ -19,6 +19,7 @@ from services.interfaces.messages import RobotState, SatelliteState
 from services.interfaces.scenario import load_scenario
 from services.recorder.metrics import compute_metrics
 from services.sim import Simulation
+from services.up import RT_AUTO_PRIORITY, rt_permitted
 from tests.support import child_pids, running_up, wait_until
 
 pytestmark = pytest.mark.live
@@ -85,8 +86,9 @@ def test_collision_live_matches_physics_and_simulation() -> None:
     per satellite), so positions 5 s after the impact agree within 0.002 m/s · 5 s + 5 mm contact-timing slack.
     """
     run_s = 8.0
-    with running_up("collision") as (_up, tap, _ep):
+    with running_up("collision") as (up, tap, _ep):
         tap.wait_alive(COLLISION_SERVICES)
+        assert_scheduling(up, fifo=False)  # up's default: normal scheduling
         reply = tap.start()
         assert reply.ok and reply.state == "running", reply
         wait_until(lambda: scenario_time(tap, "sat1") >= run_s, 60, f"scenario time {run_s} s")
@@ -130,8 +132,9 @@ def test_free_floating_live_push_gives_impulse_over_mass() -> None:
     """Live free floating: every scripted push, felt by the sim sensor process and processed into R, changes the
     ODS velocity by impulse / mass within 2 %; the robot tracks within 10 mm / 2 mm RMS."""
     sc = load_scenario("free_floating")
-    with running_up("free_floating") as (_up, tap, _ep):
+    with running_up("free_floating", "--rt-priority", "auto") as (up, tap, _ep):
         tap.wait_alive(["ods/ods", "controller/robot_1", "ftsensor/ft_1"])
+        assert_scheduling(up, fifo=rt_permitted(RT_AUTO_PRIORITY))  # --rt-priority auto (CI runs as root)
         assert tap.start().ok
         wait_until(lambda: scenario_time(tap, "sat1") >= 8.4, 60, "the third push")
         msgs = tap.snapshot()
@@ -143,6 +146,24 @@ def test_free_floating_live_push_gives_impulse_over_mass() -> None:
         assert np.linalg.norm(dv - expected) <= 0.02 * np.linalg.norm(expected), (push, dv, expected)
     t = compute_metrics(msgs).tracking["sat1"]
     assert t.position_m.max <= 0.010 and t.position_m.rms <= 0.002, t.position_m
+
+
+def assert_scheduling(up: object, fifo: bool) -> None:
+    """With `fifo`, controllers at 50, ODS 49, sensors 48 under SCHED_FIFO (every thread; the main one checked);
+    without, normal scheduling; the supervisor itself normal either way."""
+    expected = {"controller": RT_AUTO_PRIORITY, "ods": RT_AUTO_PRIORITY - 1, "ftsensor": RT_AUTO_PRIORITY - 2}
+    pids = child_pids(up)  # type: ignore[arg-type]
+    assert pids
+    for name, pid in pids.items():
+        prio = expected.get(name.split("/")[0])
+        if prio is None:
+            continue
+        policy = os.sched_getscheduler(pid)
+        if fifo:
+            assert (policy, os.sched_getparam(pid).sched_priority) == (os.SCHED_FIFO, prio), name
+        else:
+            assert policy == os.SCHED_OTHER, name
+    assert os.sched_getscheduler(up.proc.pid) == os.SCHED_OTHER  # type: ignore[attr-defined]
 
 
 def _robots_holding(tap: object, since_ns: int, reason: str | None, robots: list[str]) -> bool:
