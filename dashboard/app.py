@@ -318,7 +318,7 @@ class Dashboard:
         self.samplers: dict[str, Sampler] = {}
         self._alive_events: deque[tuple[str, str, bool, float]] = deque(maxlen=1024)
         bus.on_alive_change(lambda s, i, up: self._alive_events.append((s, i, up, _now_s())))
-        self.estop = EStopLatch(bus.publisher(keys.estop))
+        self.estop = EStopLatch(bus.publisher(keys.estop, block=True))  # a command: never dropped
         self.status_pub = bus.publisher(keys.status(SERVICE, IDENT))
 
         # Render-loop statistics (shown in the dashboard's own health row and status).

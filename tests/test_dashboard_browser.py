@@ -371,9 +371,11 @@ def test_live_scenario_start_gains_estop_and_health() -> None:
                 const b = e.target.closest('button');
                 if (b && b.textContent.includes('EMERGENCY STOP') && window.__estopAt === null) {
                     window.__estopAt = Date.now(); } }, true); }""")
-            box = page.get_by_role("button", name="EMERGENCY STOP").bounding_box()
+            # Playwright's own click (waits until the button is stable and would receive the click): a click at
+            # a bounding box's centre missed the button when the panel's layout moved in between (the page then
+            # never saw a click at all).
             t_click = time.monotonic()
-            page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+            page.get_by_role("button", name="EMERGENCY STOP").click()
             t_clicked = time.monotonic()
             wall_minus_mono = time.time() - time.monotonic()
             t_page_wall = float(page.evaluate("() => window.__estopAt")) / 1e3
@@ -390,7 +392,14 @@ def test_live_scenario_start_gains_estop_and_health() -> None:
                     return max(first.values()) - t_page_wall
                 return None
 
-            elapsed = wait_for(both_holding, 5.0, "both robots to hold on e-stop", poll_s=0.005)
+            try:
+                elapsed = wait_for(both_holding, 5.0, "both robots to hold on e-stop", poll_s=0.005)
+            except AssertionError as err:
+                last = {m.robot_id: (m.mode, m.hold_reason) for m in obs.robots_since(t_click)}
+                raise AssertionError(
+                    f"{err}; the page registered the click {t_page - t_click:.3f} s after it was sent; e-stop "
+                    f"messages on the bus since: {sum(t > t_click for t in obs.estop_seen)}; last robot states: "
+                    f"{last}") from None
             on_bus = next((t - t_page for t in obs.estop_seen if t > t_click), math.nan)
             print(f"e-stop: Playwright's click reached the page after {t_page - t_click:.3f} s (returned after "
                   f"{t_clicked - t_click:.3f} s); from the page's click: on the bus {on_bus:.3f} s, both robots "
