@@ -7,6 +7,7 @@ child process is killed.
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import time
@@ -29,8 +30,14 @@ COLLISION_SERVICES = ["ods/ods", "controller/robot_1", "controller/robot_2", "ft
 
 def assert_equal_and_opposite(msgs: list[tuple[str, object, int]]) -> None:
     """The contact wrench of every contact interval (tag) is equal and opposite on the two satellites within
-    sensor noise: 5σ of two independent 0.01 N channels plus the 0.05 N deadband at first touch = 0.08 N;
-    at least 90 % of the intervals reached both sides (a dropped message loses one)."""
+    sensor noise and the deadband; at least 90 % of the intervals reached both sides (a dropped message loses one).
+
+    Bound: both sides feel ±F, read F + n₁ and −F + n₂ (independent noise, 0.01 N per axis). Where neither is
+    zeroed, |sum| = |n₁ + n₂|; at the first and last touch one side can fall under the 0.05 N deadband and read 0
+    while the other reads just above it, and then |sum| < 0.05 + |n₂ − n₁|. |n₂ − n₁| is a 3-D Gaussian of
+    √2 · 0.01 N per axis (less after the filter); 6 of those (P(χ₃ > 6) ≈ 1e-7 per interval) + 0.05 = 0.135 N.
+    Measured: the worst interval is always a deadband one, 0.054–0.069 N over six simulation seeds, 0.081 N once
+    live (the old 0.08 bound left out the noise on the deadband side)."""
     tags: dict[str, dict[float, np.ndarray]] = {"sat1": {}, "sat2": {}}
     for k, m, _ in msgs:
         for sat in tags:
@@ -43,7 +50,7 @@ def assert_equal_and_opposite(msgs: list[tuple[str, object, int]]) -> None:
     peak = max(float(np.linalg.norm(tags["sat1"][t])) for t in common)
     assert peak > 1.0, peak
     worst = max(float(np.linalg.norm(tags["sat1"][t] + tags["sat2"][t])) for t in common)
-    assert worst <= 0.08, worst
+    assert worst <= 0.05 + 6 * math.sqrt(2) * 0.01, worst
 
 
 def scenario_time(tap: object, sat: str) -> float:
