@@ -9,7 +9,7 @@ Measured in a real `simulate` run (the collision scenario by default, recording 
   msgspec's C constructor path — a lower bound of what building them in Python costs;
 - encoding them (`services.interfaces.codec.encode`, msgspec's JSON encoder);
 - for comparison, not in the floor: the hand-over to the writer process as it costs today
-  (`WriterProcess.write_msg` and its flushes, the encoding excluded).
+  (`WriterProcess.write_msg` with the flushes it makes, the encoding excluded).
 
 The floor (kernels + building + encoding) is a lower bound of the main process's CPU per period with this
 design (JSON messages for every recorded topic at the live rates, the same nodes live and simulated): 2 ms
@@ -103,17 +103,14 @@ def main(argv: list[str] | None = None) -> int:
         return b
 
     writer_process.codec.encode = counting_encode  # type: ignore[attr-defined]  # the writer's own reference
-    orig_write = writer_process.WriterProcess.write_msg
-    orig_flush = writer_process.WriterProcess.flush
+    orig_write = writer_process.WriterProcess.write_msg  # its flushes happen inside it (the last one in close)
     writer_process.WriterProcess.write_msg = _wrap(orig_write, handoff)  # type: ignore[method-assign]
-    writer_process.WriterProcess.flush = _wrap(orig_flush, handoff)  # type: ignore[method-assign]
     try:
         with tempfile.TemporaryDirectory() as d:
             summary = simulate(args.scenario, args.duration, f"{d}/run.mcap", overwrite=True)
     finally:
         writer_process.codec.encode = real_encode  # type: ignore[attr-defined]
         writer_process.WriterProcess.write_msg = orig_write  # type: ignore[method-assign]
-        writer_process.WriterProcess.flush = orig_flush  # type: ignore[method-assign]
     periods = (args.duration + WARMUP_S) / PERIOD_S
     wrap_ns = _wrapper_cost_ns()
 
