@@ -35,7 +35,7 @@ import zenoh
 
 from services.interfaces import codec
 from services.interfaces.keys import Keys
-from services.interfaces.messages import GainsReply, GainsRequest, RobotState, SatelliteState
+from services.interfaces.messages import EStop, GainsReply, GainsRequest, RobotState, SatelliteState
 from services.interfaces.scenario import load_scenario
 from services.runtime.zenoh_bus import ZenohOptions, open_client_session, query
 from tests.support import free_port
@@ -159,6 +159,7 @@ class Observer:
             self.session.declare_subscriber(keys.estop, self._on_estop),
         ]
         self.estop_seen: list[float] = []
+        self.estops: list[tuple[float, bool, str, str]] = []
 
     def _on_alive(self, s: zenoh.Sample) -> None:
         parsed = self.keys.parse_alive(str(s.key_expr))
@@ -177,9 +178,11 @@ class Observer:
             self.robots.append((time.monotonic(), m))
             del self.robots[:-4000]
 
-    def _on_estop(self, _s: zenoh.Sample) -> None:
+    def _on_estop(self, s: zenoh.Sample) -> None:
+        m = codec.decode(s.payload.to_bytes(), EStop)
         with self.lock:
             self.estop_seen.append(time.monotonic())
+            self.estops.append((time.monotonic(), m.engaged, m.source, m.reason))
 
     def wait_alive(self, names: set[str], timeout_s: float) -> None:
         """Until every `service/id` in `names` has a liveliness token."""
@@ -408,18 +411,30 @@ def test_live_scenario_start_gains_estop_and_health() -> None:
                 f"robots held {elapsed:.3f} s after the page's click (allowed {ESTOP_HOLD_S}); e-stop on the bus "
                 f"{on_bus:.3f} s after it")
 
-            # Release: the latched e-stop is lifted and both robots resume tracking their satellites.
+            # Release: the latched e-stop is lifted and both robots resume tracking their satellites — or, if the
+            # e-stop lasted long (a slow page), hold on the workspace box: the ODS runs on during an e-stop, and the
+            # contact is felt between the mockups, which stand still, so the satellites can pass each other and
+            # leave the robots' box (seen once in 8 runs, 1.8 s from click to release). Either way: not the e-stop.
             t_release = time.monotonic()
             page.get_by_role("button", name="Release e-stop").click()
 
+            def released(m: RobotState) -> bool:
+                return m.mode == "tracking" or (m.mode == "holding" and m.hold_reason == "workspace_limit")
+
             def both_tracking() -> float | None:
                 states = {m.robot_id: m for m in obs.robots_since(t_release)}
-                if all(r in states and states[r].mode == "tracking" for r in ("robot_1", "robot_2")):
+                if all(r in states and released(states[r]) for r in ("robot_1", "robot_2")):
                     return time.monotonic() - t_release
                 return None
 
-            resumed = wait_for(both_tracking, STATE_S, "both robots to resume tracking after the release")
-            print(f"release: both robots tracking {resumed:.3f} s after the click")
+            try:
+                resumed = wait_for(both_tracking, STATE_S, "both robots to resume tracking after the release")
+            except AssertionError as err:
+                last = {m.robot_id: (m.mode, m.hold_reason) for m in obs.robots_since(t_release)}
+                seen = [(round(t - t_release, 3), e, src, why) for t, e, src, why in obs.estops if t > t_release - 1]
+                raise AssertionError(f"{err}; last robot states: {last}; e-stop messages from 1 s before the "
+                                     f"release click on (s after it, engaged, source, reason): {seen[:12]}") from None
+            print(f"release: both robots released {resumed:.3f} s after the click")
             page.get_by_text("released (dashboard)").wait_for(timeout=STATE_S * 1000)
 
             # Kill one service: its row turns red ("gone").
