@@ -266,3 +266,43 @@ def test_a_long_sensor_stall_in_contact_pauses_the_scenario() -> None:
     assert sim.ods.packet_timeouts == 1
     speeds = [abs(m.twist.linear.x) for k, m, _ in sim.messages if k.endswith("/state") and k.startswith("emu/sat/")]
     assert max(speeds) <= 0.0401, max(speeds)  # the approach speed is 0.04 m/s each
+
+
+def test_an_estop_pauses_the_scenario_until_an_operator_resumes_it() -> None:
+    """An e-stop holds the robots and pauses the scenario (a scenario running on without its hardware lets
+    satellites pass through each other: the still-standing mockups feel no contact); start and resume are refused
+    while it is engaged; the release does not resume by itself; after a resume the robots track again."""
+    from services.interfaces.messages import EStop, Time
+
+    sc = load_scenario("free_floating")
+    sim = Simulation(sc, load_lab(sc.lab), scenario_name="free_floating", keep_messages=True)
+    estop = sim.bus.publisher(sim.keys.estop)
+    sim.run(1.0)
+    t_before = sim.ods.engine.time_s
+
+    def put(engaged: bool) -> None:
+        estop.put(EStop(timestamp=Time.from_ns(sim.clock.now_ns()), engaged=engaged, source="test", reason="t"))
+
+    def robot() -> RobotState:
+        return [m for k, m, _ in sim.messages if isinstance(m, RobotState)][-1]
+
+    put(True)
+    sim.advance(sim.clock.now_ns() + round(0.05e9))
+    assert (sim.ods.run_state, sim.ods.pause_reason) == ("paused", "e-stop")
+    assert (robot().mode, robot().hold_reason) == ("holding", "estop")
+    frozen = sim.ods.engine.time_s
+    assert frozen - t_before < 0.01  # paused within the ODS tick after the message
+    refused = sim.control("resume")
+    assert not refused.ok and "e-stop is engaged" in refused.message  # type: ignore[attr-defined]
+    sim.advance(sim.clock.now_ns() + round(0.5e9))
+    assert sim.ods.engine.time_s == frozen
+
+    put(False)
+    sim.advance(sim.clock.now_ns() + round(0.1e9))
+    assert sim.ods.run_state == "paused" and sim.ods.engine.time_s == frozen  # no resume by itself
+    assert (robot().mode, robot().hold_reason) == ("holding", "paused")
+    assert sim.control("resume").ok  # type: ignore[attr-defined]
+    sim.advance(sim.clock.now_ns() + round(1.0e9))
+    assert sim.ods.run_state == "running" and sim.ods.engine.time_s > frozen + 0.9
+    assert robot().mode == "tracking"
+    sim.close()

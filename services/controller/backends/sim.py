@@ -28,6 +28,7 @@ about −1.5 ms.
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numba
@@ -36,6 +37,8 @@ import numpy as np
 from services.controller.backends.base import RobotBackend, RobotMeasurement
 from services.controller.ur10e import Ur10eModel
 from services.core.finite import all_finite
+
+log = logging.getLogger("orbitemu.controller.sim")
 
 
 @dataclass(frozen=True)
@@ -180,6 +183,8 @@ class SimRobot(RobotBackend):
         return alpha
 
     def _stop(self, message: str) -> None:
+        if not self.protective_stop:  # what the robot's log would say (the controller reports the stop itself)
+            log.warning("sim robot: %s", message)
         self.protective_stop = True
         self.message = message
         self.dq[:] = 0.0
