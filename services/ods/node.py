@@ -25,7 +25,6 @@ from services.interfaces.keys import Keys
 from services.interfaces.messages import (
     ODS_COMMANDS,
     ContactWrench,
-    EStop,
     OdsControlReply,
     OdsControlRequest,
     SatelliteState,
@@ -96,10 +95,6 @@ class OdsNode(Node):
         self.pause_reason = ""
         #: Start by itself once every peer is alive (`orbitemu ods --start`).
         self.autostart = False
-        #: The latched e-stop as last seen on the bus: while engaged the scenario is paused and will not start or
-        #: resume (the robots hold, so a running scenario would go on without its hardware).
-        self._estop = bus.latest(keys.estop, EStop)
-        self.estop_engaged = False
         self._load(scenario, scenario_name)
         bus.queryable(keys.ods_control, OdsControlRequest, self.control)
 
@@ -193,9 +188,6 @@ class OdsNode(Node):
         if cmd in ("start", "resume"):
             if self.run_state == "running":
                 return self._reply(True, "already running")
-            self._take_estop()
-            if self.estop_engaged:
-                return self._reply(False, f"cannot {cmd}: the e-stop is engaged (release it first)")
             if cmd == "resume" and self.run_state != "paused":
                 return self._reply(False, f"resume needs a paused scenario (state is {self.run_state})")
             missing = self.missing_peers()
@@ -221,17 +213,6 @@ class OdsNode(Node):
         self.run_state = "stopped"
         log.info("scenario stopped", extra={"scenario_time_s": self.engine.time_s})
         return self._reply(True)
-
-    def _take_estop(self) -> None:
-        """Follow the e-stop: engaged → pause a running scenario (no automatic resume after the release)."""
-        es = self._estop.take_new()
-        if es is not None and es.msg.engaged != self.estop_engaged:
-            self.estop_engaged = es.msg.engaged
-            log.log(logging.WARNING if self.estop_engaged else logging.INFO,
-                    "e-stop %s", "engaged" if self.estop_engaged else "released",
-                    extra={"source": es.msg.source, "reason": es.msg.reason})
-        if self.estop_engaged and self.run_state == "running":
-            self._pause("e-stop")
 
     def _pause(self, reason: str) -> None:
         self.run_state, self.pause_reason = "paused", reason
@@ -261,8 +242,7 @@ class OdsNode(Node):
     def tick(self, now_ns: int) -> None:
         """Take wrenches, integrate up to `now`, publish states."""
         now_s = now_ns * 1e-9
-        self._take_estop()
-        if self.autostart and self.run_state == "loaded" and not self.missing_peers() and not self.estop_engaged:
+        if self.autostart and self.run_state == "loaded" and not self.missing_peers():
             self.autostart = False
             self.control(OdsControlRequest(command="start"))
         if self.run_state == "running":
@@ -384,7 +364,6 @@ class OdsNode(Node):
         details["contact_packet_timeouts"] = self.packet_timeouts
         details["contact_wait_s"] = round(self.contact_wait_s, 6)
         details["contact_packets_late"] = self.packets.late
-        details["estop"] = self.estop_engaged
         missing = self.missing_peers()
         if missing:
             details["missing"] = ", ".join(missing)
