@@ -43,11 +43,13 @@ def test_loop_counts_an_overrun_and_skips_instead_of_bursting() -> None:
     assert loop.stats.skipped >= 5  # 40 ms = 8 periods of 5 ms
     assert loop.stats.max_tick_s >= 0.039
     after = [b - a for a, b in itertools.pairwise(ticks[10:21])]
-    # A burst would put ticks back to back (µs apart). Without one, two ticks are a period apart less the
-    # lateness of the second (scheduling jitter on a busy machine, as the loop itself measured it, at most half a
-    # period here), less 0.2 ms of timer granularity.
-    jitter = min(loop.stats.max_lateness_s * 1e9, 0.5 * loop.period_ns)
-    assert min(after) >= loop.period_ns - jitter - 0.2e6, (after, loop.stats)
+    # A burst would run the ~8 missed ticks back to back (µs apart): the 10 intervals after the stall would span
+    # ≈ 2 periods. Without one they span 10 periods, give or take the lateness of their first and last tick
+    # (scheduling jitter on a busy machine, as the loop itself measured it; capped at 2 periods, which still
+    # separates the two cases) and 0.2 ms of timer granularity. Single intervals are not bounded: one tick 2.8 ms
+    # late followed by one on time is 2.2 ms apart, with no burst (CI).
+    jitter = min(loop.stats.max_lateness_s * 1e9, 2 * loop.period_ns)
+    assert ticks[20] - ticks[10] >= 10 * loop.period_ns - jitter - 0.2e6, (after, loop.stats)
 
 
 def test_loop_phase_sits_on_the_wall_clock_grid() -> None:
