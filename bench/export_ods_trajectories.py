@@ -36,7 +36,7 @@ def main() -> int:
     for name in ("free_floating", "collision"):
         sc = load_scenario(name)
         lab = load_lab(sc.lab)
-        sim = Simulation(sc, lab, keep_messages=True, scenario_name=name)
+        sim = Simulation.of(name, keep_messages=True)
         sim.run(sc.scenario.duration_s)
         sim.close()
         for sat in sc.satellite:

@@ -25,7 +25,6 @@ import time
 from collections import defaultdict
 from collections.abc import Callable
 
-from services.interfaces.lab import load_lab
 from services.interfaces.scenario import load_scenario
 from services.sim import WARMUP_S, Simulation, simulate
 
@@ -44,8 +43,8 @@ def _speed_cli(name: str, duration_s: float, out_dir: str) -> tuple[float, float
 
 def _speed(name: str, duration_s: float) -> tuple[float, float]:
     """(speed against wall time, speed against CPU time) of the simulation alone (every message kept)."""
-    sc = load_scenario(name)
-    sim = Simulation(sc, load_lab(sc.lab), scenario_name=name, keep_messages=True)
+    load_scenario(name)
+    sim = Simulation.of(name, keep_messages=True)
     t0, c0 = time.perf_counter(), time.process_time()
     sim.run(duration_s)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
@@ -55,8 +54,8 @@ def _speed(name: str, duration_s: float) -> tuple[float, float]:
 
 def _breakdown(name: str, duration_s: float) -> tuple[float, dict[str, tuple[int, int, int, float]]]:
     """(CPU time [s], {family: (total CPU ns, ticks, nodes, median ns per tick)}) of an instrumented run."""
-    sc = load_scenario(name)
-    sim = Simulation(sc, load_lab(sc.lab), scenario_name=name, keep_messages=True)
+    load_scenario(name)
+    sim = Simulation.of(name, keep_messages=True)
     cost: dict[str, list[int]] = defaultdict(list)
     nodes: dict[str, int] = defaultdict(int)
 

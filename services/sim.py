@@ -2,9 +2,10 @@
 than real time, recording the same topics and schemas as a live recording.
 
 The same node classes as the live services (OdsNode, ControllerNode, FtSensorNode) tick at their live rates and
-phases (sensor, then ODS, then controller, on a shared grid) over the in-process `LocalBus`; the simulated
-robots (`SimRobot`) advance by exactly one control period per cycle. Same scenario, lab, seed → the same
-message stream, bit for bit.
+phases (sensor, then ODS, then controller, on a shared grid: `services.plan`) over the in-process `LocalBus`; the
+simulated robots (`SimRobot`) advance by exactly one control period per cycle. Same scenario, lab, seed → the
+same message stream, bit for bit. The run plan is compiled with `Overrides(simulate=True)` (every robot and
+sensor simulated) unless a caller passes its own overrides (e.g. a sensor on the CAN device emulator).
 """
 
 from __future__ import annotations
@@ -22,12 +23,12 @@ import msgspec
 from services.controller.backends.sim import SimRobot
 from services.controller.node import ControllerNode
 from services.ftsensor.node import FtSensorNode
+from services.ftsensor.service import backend_factory as sensor_backend_factory
 from services.interfaces.keys import Keys
-from services.interfaces.lab import Lab, load_lab, resolve_lab_path
-from services.interfaces.messages import OdsControlRequest
-from services.interfaces.scenario import Scenario, load_scenario, resolve_scenario_path
+from services.interfaces.messages import OdsControlReply, OdsControlRequest
 from services.interfaces.tomlconfig import ConfigError
 from services.ods.node import OdsNode
+from services.plan import PHASE_CONTROLLER_S, PHASE_ODS_S, PHASE_SENSOR_S, Overrides, RunPlan, load_plan
 from services.recorder.writer import RecordingWriter
 from services.recorder.writer_process import WriterProcess
 from services.runtime.bus import LocalBus
@@ -38,10 +39,7 @@ log = logging.getLogger("orbitemu.sim")
 
 #: Time the nodes run before the scenario starts (sensors tare, controllers settle) [s].
 WARMUP_S = 0.5
-#: Phases of the node families on the shared grid [s] (the live services use the same ones).
-PHASE_SENSOR_S = 0.0
-PHASE_ODS_S = 0.0008
-PHASE_CONTROLLER_S = 0.0016
+__all__ = ["PHASE_CONTROLLER_S", "PHASE_ODS_S", "PHASE_SENSOR_S", "WARMUP_S", "Simulation", "simulate"]
 
 
 @dataclass
@@ -54,15 +52,21 @@ class _Slot:
 
 @dataclass
 class Simulation:
-    """A scenario wired in one process. `run()` advances it; `messages` keeps every message if asked."""
+    """A run plan wired in one process. `run()` advances it; `messages` keeps every message if asked.
 
-    scenario: Scenario
-    lab: Lab
-    seed: int = 0
+    The plan should be compiled with `Overrides(simulate=True)` (`Simulation.of`); a sensor the plan puts on the
+    CAN device emulator talks real CAN frames to it (wall-clock timing: not bit-reproducible). A robot always is
+    the simulated one."""
+
+    plan: RunPlan
     key_prefix: str = "emu"
-    scenario_name: str = ""
     keep_messages: bool = False
     messages: list[tuple[str, msgspec.Struct, int]] = field(default_factory=list)
+
+    @classmethod
+    def of(cls, scenario: str, lab: str = "", seed: int = 0, **kw: object) -> Simulation:
+        """The simulation of a scenario (name or path) in its lab (or `lab`), every block simulated."""
+        return cls(load_plan(scenario, lab, Overrides(simulate=True, seed=seed)), **kw)  # type: ignore[arg-type]
 
     def __post_init__(self) -> None:
         self.clock = SimClock(0)
@@ -70,24 +74,15 @@ class Simulation:
         self.keys = Keys(self.key_prefix)
         if self.keep_messages:
             self.bus.taps.append(lambda k, m, t: self.messages.append((k, m, t)))
+        plan = self.plan
         self.sensors = {
-            s.id: FtSensorNode(self.bus, self.keys, self.scenario, self.lab, s.id, seed=self.seed,
-                               phase_s=PHASE_SENSOR_S)
-            for s in self.scenario.sensor
-            if any(sat.sensor == s.id for sat in self.scenario.satellite)
+            sid: FtSensorNode(self.bus, self.keys, sp, sensor_backend_factory(sp)) for sid, sp in plan.sensors.items()
         }
-        for sid, node in self.sensors.items():
-            if self.scenario.sensor_by_id(sid).backend != "sim":
-                log.info("simulate uses the sim backend for sensor %s (scenario says %s)", sid,
-                         self.scenario.sensor_by_id(sid).backend)
-            del node
-        self.ods = OdsNode(self.bus, self.keys, self.scenario, self.scenario_name, phase_s=PHASE_ODS_S)
+        lab, ov = plan.lab_name, plan.overrides
+        self.ods = OdsNode(self.bus, self.keys, plan.ods, loader=lambda name: load_plan(name, lab, ov).ods)
         self.controllers = {
-            r.id: ControllerNode(self.bus, self.keys, self.scenario, self.lab, r.id,
-                                 backend_factory=lambda model, q0: SimRobot(model, q0),
-                                 phase_s=PHASE_CONTROLLER_S)
-            for r in self.scenario.robot
-            if any(sat.robot == r.id for sat in self.scenario.satellite)
+            rid: ControllerNode(self.bus, self.keys, cp, backend_factory=lambda model, q0: SimRobot(model, q0))
+            for rid, cp in plan.controllers.items()
         }
         nodes: list[Node] = [*self.sensors.values(), self.ods, *self.controllers.values()]
         self._slots = []
@@ -102,7 +97,7 @@ class Simulation:
         """Simulated time [s]."""
         return self.clock.now_ns() * 1e-9
 
-    def control(self, command: str, **kw: str) -> object:
+    def control(self, command: str, **kw: str) -> OdsControlReply:
         """Send an ODS control command directly (what the queryable would do)."""
         return self.ods.control(OdsControlRequest(command=command, **kw))
 
@@ -126,8 +121,8 @@ class Simulation:
         """Warm up, start the scenario, run `duration_s` of scenario time."""
         self.advance(round(warmup_s * 1e9))
         reply = self.control("start")
-        if not reply.ok:  # type: ignore[attr-defined]
-            raise RuntimeError(f"the ODS refused to start: {reply.message}")  # type: ignore[attr-defined]
+        if not reply.ok:
+            raise RuntimeError(f"the ODS refused to start: {reply.message}")
         self.started_at_ns = self.clock.now_ns()
         end = self.started_at_ns + round(duration_s * 1e9)
         chunk = round(0.1e9)
@@ -179,13 +174,12 @@ def simulate(
 
     `writer_process`: write the mcap file in a child process (`WriterProcess`: the second core frames and
     compresses while this one simulates; the same bytes as the in-process `RecordingWriter`)."""
-    scenario = load_scenario(scenario_name)
-    lab = load_lab(lab_name or scenario.lab)
-    duration = duration_s if duration_s is not None else scenario.scenario.duration_s
+    plan = load_plan(scenario_name, lab_name, Overrides(simulate=True, seed=seed))
+    duration = duration_s if duration_s is not None else plan.duration_s
     writer: RecordingWriter | WriterProcess | None = None
     if out is not None:
-        sc_path = resolve_scenario_path(scenario_name)
-        lab_path = resolve_lab_path(lab_name or scenario.lab)
+        sc_path, lab_path = plan.recorder.scenario_path, plan.recorder.lab_path
+        assert sc_path is not None and lab_path is not None  # load_plan read them
         make_writer = WriterProcess if writer_process else RecordingWriter
         writer = make_writer(
             out, overwrite=overwrite, key_prefix=key_prefix, environment=False,  # same inputs -> same bytes
@@ -193,14 +187,14 @@ def simulate(
                 f"scenario/{sc_path.name}": ("application/toml", sc_path.read_bytes()),
                 f"lab/{lab_path.name}": ("application/toml", lab_path.read_bytes()),
             },
-            metadata={"orbitemu.run": {"mode": "simulate", "scenario": scenario.scenario.name, "seed": str(seed),
+            metadata={"orbitemu.run": {"mode": "simulate", "scenario": plan.title, "seed": str(seed),
                                        "duration_s": repr(duration)}},
         )
     from services.recorder.metrics import MetricsCollector, compute_metrics
 
     collected = MetricsCollector()  # the numbers the metrics use, not the messages: memory stays flat
     try:
-        sim = Simulation(scenario, lab, seed=seed, key_prefix=key_prefix, scenario_name=scenario_name)
+        sim = Simulation(plan, key_prefix=key_prefix)
         sim.bus.taps.append(collected.add)
         if writer is not None:
             sim.bus.taps.append(writer.write_msg)
@@ -209,8 +203,7 @@ def simulate(
             sim.run(duration, progress=ProgressBar(progress))
         finally:
             sim.close()
-        e_expected = scenario.contact.restitution if len(scenario.satellite) > 1 else None
-        metrics = compute_metrics(collected.inputs(), expected_restitution=e_expected)
+        metrics = compute_metrics(collected.inputs(), expected_restitution=plan.expected_restitution)
         if writer is not None:
             writer.add_metadata("orbitemu.simulate_metrics", {k: repr(v) for k, v in metrics.flat().items()})
             writer.close()
@@ -222,7 +215,7 @@ def simulate(
         raise
     wall = time.perf_counter() - t0  # the run, its metrics and the finished file: what the user waits for
     summary: dict[str, object] = {
-        "scenario": scenario.scenario.name,
+        "scenario": plan.title,
         "duration_s": duration,
         "wall_s": round(wall, 3),
         "speed_x": round((duration + WARMUP_S) / wall, 2) if wall > 0 else float("inf"),

@@ -1,6 +1,6 @@
 """`orbitemu up [SCENARIO]`: every service of a scenario as its own process on this machine, supervised.
 
-Topology (STACK_NOTES, docs/architecture.md): the supervisor's Zenoh session listens on the well-known endpoint
+Topology (docs/architecture.md, docs/stack_facts.md): the supervisor's Zenoh session listens on the well-known endpoint
 `tcp/127.0.0.1:PORT`; every child connects to it and also listens on its own loopback port, so gossip builds a
 full mesh that survives any one process dying. Multicast scouting is off everywhere.
 
@@ -28,10 +28,9 @@ from pathlib import Path
 from typing import IO
 
 from services.interfaces.keys import Keys
-from services.interfaces.lab import load_lab
 from services.interfaces.messages import OdsControlReply, OdsControlRequest, ServiceStatus, Time
-from services.interfaces.scenario import load_scenario, resolve_scenario_path
 from services.interfaces.tomlconfig import ConfigError
+from services.plan import Overrides, RunPlan, load_plan
 from services.runtime.service import setup_logging
 from services.runtime.zenoh_bus import QueryError, ZenohBus, ZenohOptions
 
@@ -137,8 +136,7 @@ class Supervisor:
     def __init__(self, args: argparse.Namespace) -> None:
         self.args = args
         self.scenario_name = args.scenario
-        self.scenario = load_scenario(args.scenario)
-        self.lab = load_lab(args.lab or self.scenario.lab)
+        self.run_plan: RunPlan = load_plan(args.scenario, args.lab, self.overrides(args))
         self.keys = Keys(args.key_prefix)
         self.port = args.zenoh_port or free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
@@ -147,10 +145,19 @@ class Supervisor:
         self.log_dir = Path(args.log_dir) if args.log_dir else None
         self.dashboard_url = ""
 
+    @staticmethod
+    def overrides(args: argparse.Namespace) -> Overrides:
+        """`--can-emulator`: every `can` sensor of the scenario talks CAN to the in-process device emulator."""
+        if not getattr(args, "can_emulator", False):
+            return Overrides()
+        plan = load_plan(args.scenario, args.lab)
+        return Overrides(sensor_backend={s: "can_emulator" for s, sp in plan.sensors.items() if sp.backend == "can"})
+
     # ---- children -----------------------------------------------------------------------------------------
     def _argv(self, command: str, *extra: str) -> list[str]:
-        base = [sys.executable, "-m", "services.cli", command, "--scenario", str(resolve_scenario_path(
-            self.scenario_name)), "--connect", self.endpoint, "--listen", "tcp/127.0.0.1:0",
+        assert self.run_plan.recorder.scenario_path is not None  # load_plan read the file
+        base = [sys.executable, "-m", "services.cli", command, "--scenario", str(
+            self.run_plan.recorder.scenario_path), "--connect", self.endpoint, "--listen", "tcp/127.0.0.1:0",
             "--key-prefix", self.keys.prefix, "--log-level", self.args.log_level]
         if self.args.lab:
             base += ["--lab", self.args.lab]
@@ -162,16 +169,19 @@ class Supervisor:
         return base + list(extra)
 
     def plan(self) -> list[Child]:
-        """The processes of this scenario."""
-        sc = self.scenario
-        kids = [Child("ods", "ods", "ods", self._argv("ods"))]
-        for sat in sc.satellite:
-            if sat.robot:
-                kids.append(Child(f"controller/{sat.robot}", "controller", sat.robot,
-                                  self._argv("controller", "--id", sat.robot)))
-            if sat.sensor:
-                kids.append(Child(f"ftsensor/{sat.sensor}", "ftsensor", sat.sensor,
-                                  self._argv("ftsensor", "--id", sat.sensor)))
+        """The processes of this scenario (the run plan's blocks; the overrides passed on to each)."""
+        kids = []
+        emulated = [s for s, kind in self.run_plan.overrides.sensor_backend.items() if kind == "can_emulator"]
+        for service, ident in self.run_plan.children():
+            if service == "ods":
+                extra = [a for s in emulated for a in ("--sensor-backend", f"{s}=can_emulator")]
+                kids.append(Child("ods", "ods", "ods", self._argv("ods", *extra)))
+            elif service == "controller":
+                kids.append(Child(f"controller/{ident}", "controller", ident, self._argv("controller", "--id", ident)))
+            else:
+                extra = ["--backend", "can", "--can-emulator"] if ident in emulated else []
+                kids.append(Child(f"ftsensor/{ident}", "ftsensor", ident, self._argv("ftsensor", "--id", ident,
+                                                                                     *extra)))
         if self.args.record:
             extra = ["--out", self.args.record] + (["--overwrite"] if self.args.overwrite else [])
             kids.append(Child("recorder", "recorder", "recorder", self._argv("recorder", *extra)))
@@ -356,12 +366,15 @@ def main(argv: list[str] | None = None) -> int:
                         "RLIMIT_RTPRIO), else normal scheduling; 0 (default) = normal scheduling")
     p.add_argument("--time-driven", action="store_true",
                    help="the ODS and controllers tick only at their fixed phase, never early on arriving data")
+    p.add_argument("--can-emulator", action="store_true",
+                   help="every `can` sensor of the scenario talks CAN to an in-process ATI device emulator that feels "
+                        "the simulated physics (the ODS is told, so scripted pushes are applied once)")
     args = p.parse_args(argv)
     setup_logging("supervisor", "up", "info")
     args.rt_priority = resolve_rt_priority(args.rt_priority)
     try:
         sup = Supervisor(args)
-    except (ConfigError, FileNotFoundError, ValueError) as err:
+    except (ConfigError, FileNotFoundError, ValueError, KeyError) as err:
         print(f"orbitemu up: {err}", file=sys.stderr)
         return 2
 

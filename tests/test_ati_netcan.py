@@ -308,7 +308,7 @@ def test_pipeline_over_can_recovers_push_in_R(rig: Rig) -> None:
     CAN and processed (tare with the mockup weight in, gravity compensation at a new orientation) comes back as
     the same push in R, within CAN quantisation (~0.01 N)."""
     lab_T_R = pin.SE3(pin.exp3(np.array([0.0, 0.0, 0.5])), np.array([1.0, 0.0, 1.0]))
-    push = Push(np.array([2.0, -1.0, 0.5]), np.array([0.05, 0.0, 0.02]), start_s=1.0, duration_s=1.0)
+    push = Push(t_s=1.0, duration_s=1.0, force_n=(2.0, -1.0, 0.5), torque_nm=(0.05, 0.0, 0.02))
     sim = SimSensor(SimSensorParams(mass_kg=1.0, pushes=(push,)), rng_seed=0)
     sensor_T_com = pin.SE3(np.eye(3), np.array([0.0, 0.0, 0.08]))
     proc = WrenchProcessor(ProcessorConfig(sensor_T_com=sensor_T_com, payload_mass_kg=1.0))

@@ -125,10 +125,12 @@ def test_shipped_scenarios_and_lab_load() -> None:
     for name in ("free_floating", "collision"):
         sc = load_scenario(name)
         assert sc.orbit.altitude_m == 800e3 and sc.ods.torque_scale == 0.0005
-        for r in sc.robot:
-            assert (r.gains.p_trans, r.gains.p_rot, r.gains.d_trans, r.gains.d_rot) == (10.0, 1.0, 0.0, 0.0)
-            vm = r.virtual_model
-            assert (vm.end_effector_mass_kg, vm.link_mass_kg, vm.link_inertia_scale) == (1.0, 0.01, 1e-6)
+        from services.plan import load_plan
+
+        for cp in load_plan(name).controllers.values():  # the gains in force: file values over core defaults
+            g, vm = cp.solver.gains, cp.solver.vfdm.virtual
+            assert (g.p_translation, g.p_rotation, g.d_translation, g.d_rotation) == (10.0, 1.0, 0.0, 0.0)
+            assert (vm.end_effector_mass_kg, vm.link_mass_kg, vm.link_inertia_ratio) == (1.0, 0.01, 1e-6)
         load_lab(sc.lab)
     assert len(load_scenario("collision").satellite) == 2
 

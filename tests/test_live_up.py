@@ -15,7 +15,6 @@ import time
 import numpy as np
 import pytest
 
-from services.interfaces.lab import load_lab
 from services.interfaces.messages import RobotState, SatelliteState
 from services.interfaces.scenario import load_scenario
 from services.recorder.metrics import compute_metrics
@@ -121,8 +120,8 @@ def test_collision_live_matches_physics_and_simulation() -> None:
         assert t.position_m.max <= 0.010, (sat, t.position_m)
         assert t.position_m.rms <= 0.002, (sat, t.position_m)
     # agreement with the deterministic simulation
-    sc = load_scenario("collision")
-    sim = Simulation(sc, load_lab(sc.lab), keep_messages=True, scenario_name="collision")
+    load_scenario("collision")
+    sim = Simulation.of("collision", keep_messages=True)
     sim.run(run_s)
     sim.close()
     for sat in ("sat1", "sat2"):

@@ -174,12 +174,11 @@ def test_collector_keeps_the_fields_of_the_messages() -> None:
     simulated collision, field by field: stamps on the first satellite stamp, positions, velocities, forces,
     flags, modes, counters, per-channel delays; message types the metrics do not use are counted, not kept."""
     from services.interfaces import messages as m
-    from services.interfaces.lab import load_lab
     from services.interfaces.scenario import load_scenario
     from services.sim import Simulation
 
-    sc = load_scenario("collision")
-    sim = Simulation(sc, load_lab(sc.lab), scenario_name="collision", keep_messages=True)
+    load_scenario("collision")
+    sim = Simulation.of("collision", keep_messages=True)
     c = mt.MetricsCollector()
     sim.bus.taps.append(c.add)
     sim.run(0.2, warmup_s=0.1)

@@ -21,8 +21,8 @@ import zenoh
 
 from services.interfaces import messages as m
 from services.interfaces.keys import Keys
-from services.interfaces.scenario import load_scenario
 from services.ods.node import OdsNode
+from services.plan import load_plan
 from services.recorder.reading import load_recording, raw_messages
 from services.recorder.replay import resimulate
 from services.recorder.writer import RecordingWriter, attachments_for
@@ -118,14 +118,13 @@ def test_resimulation_reproduces_the_ods(tmp_path: Path) -> None:
     contact force of 1.5 N (0.1 s) is published on sat1's wrench key at 500 Hz. Re-simulating from the recorded
     wrenches reproduces the recorded trajectory (< 1 µm); dropping the wrenches does not (negative control)."""
     sc_path = ROOT / "scenarios" / "collision.toml"
-    scenario = load_scenario(sc_path)
     clock = SimClock(0)
     bus = LocalBus(clock)
     keys = Keys("emu")
     path = tmp_path / "ods.mcap"
     writer = RecordingWriter(path, attachments=attachments_for(sc_path), environment=False)
     bus.taps.append(lambda k, msg, t: writer.write_msg(k, msg, t))
-    ods = OdsNode(bus, keys, scenario, "collision", phase_s=0.0005)
+    ods = OdsNode(bus, keys, load_plan(sc_path).ods)
     pub = {s: bus.publisher(keys.sat_wrench(s)) for s in ("sat1", "sat2")}
     assert ods.control(m.OdsControlRequest(command="start")).ok
     period = 2_000_000

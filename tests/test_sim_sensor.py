@@ -42,9 +42,7 @@ def test_scripted_push_in_R_round_trips_through_processor() -> None:
     (independently tested against pinocchio and hand formulas) comes back as the same wrench in R, only while
     the push is active."""
     lab_T_R = pin.SE3(pin.exp3(np.array([0.0, 0.0, 0.7])), np.array([1.0, 2.0, 0.5]))
-    push = Push(
-        np.array([1.5, -0.5, 0.2]), np.array([0.02, 0.0, -0.01]), start_s=1.0, duration_s=0.5, frame="R"
-    )
+    push = Push(t_s=1.0, duration_s=0.5, force_n=(1.5, -0.5, 0.2), torque_nm=(0.02, 0.0, -0.01), frame="R")
     sim = SimSensor(SimSensorParams(mass_kg=1.0, pushes=(push,)), rng_seed=0)
     sensor_T_com = pin.SE3(pin.exp3(np.array([0.0, 0.0, 0.4])), np.array([0.01, 0.0, 0.1]))
     proc = WrenchProcessor(ProcessorConfig(sensor_T_com=sensor_T_com, payload_mass_kg=1.0))

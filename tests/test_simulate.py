@@ -17,7 +17,6 @@ import pytest
 from services.core.cw import cw_stm
 from services.core.orbit import mean_motion
 from services.interfaces import codec
-from services.interfaces.lab import load_lab
 from services.interfaces.messages import ContactWrench, RobotState, SatelliteState
 from services.interfaces.scenario import load_scenario
 from services.recorder.metrics import compute_metrics
@@ -25,8 +24,8 @@ from services.sim import Simulation, main
 
 
 def run(name: str, duration_s: float, seed: int = 0) -> Simulation:
-    sc = load_scenario(name)
-    sim = Simulation(sc, load_lab(sc.lab), seed=seed, scenario_name=name, keep_messages=True)
+    load_scenario(name)
+    sim = Simulation.of(name, seed=seed, keep_messages=True)
     sim.run(duration_s)
     sim.close()
     return sim
@@ -218,8 +217,8 @@ def test_ctrl_c_leaves_a_complete_recording(tmp_path: Path) -> None:
 def _stalled_collision(stall_s: float, after_contact_s: float = 0.008) -> Simulation:
     """The collision with both sensors silent (no reading, no contact packet) for `stall_s` of clock time,
     starting `after_contact_s` into the contact: a sensor process stalled live."""
-    sc = load_scenario("collision")
-    sim = Simulation(sc, load_lab(sc.lab), scenario_name="collision", keep_messages=True)
+    load_scenario("collision")
+    sim = Simulation.of("collision", keep_messages=True)
     t_contact = 2.502  # first contact force, seconds after the start (deterministic: the unstalled run's)
     lo, hi = t_contact + after_contact_s, t_contact + after_contact_s + stall_s
     for node in sim.sensors.values():

@@ -14,7 +14,7 @@ import msgspec
 import pytest
 from mcap.reader import make_reader
 
-from services.interfaces.lab import load_lab, resolve_lab_path
+from services.interfaces.lab import resolve_lab_path
 from services.interfaces.scenario import load_scenario
 from services.recorder.writer import RecordingWriter
 from services.recorder.writer_process import BATCH, WriterProcess
@@ -24,8 +24,7 @@ from services.sim import Simulation
 @pytest.fixture(scope="module")
 def messages() -> list[tuple[str, msgspec.Struct, int]]:
     """0.3 s of the collision scenario (every message type of a run: states, wrenches, targets, status)."""
-    sc = load_scenario("collision")
-    sim = Simulation(sc, load_lab(sc.lab), scenario_name="collision", keep_messages=True)
+    sim = Simulation.of("collision", keep_messages=True)
     sim.run(0.3, warmup_s=0.2)
     sim.close()
     return sim.messages

@@ -74,8 +74,8 @@ class ControllerParams:
 
     cycle_s: float = 0.002
     stale_timeout_s: float = 0.1
-    workspace_min_m: tuple[float, float, float] = (-1.3, -1.3, -0.3)
-    workspace_max_m: tuple[float, float, float] = (1.3, 1.3, 1.6)
+    workspace_min_m: tuple[float, float, float] = (-1.3, -1.3, -0.5)
+    workspace_max_m: tuple[float, float, float] = (1.3, 1.3, 1.5)
     feedforward_s: float = 0.1073
     max_extrapolation_s: float = 0.3
     hold_deceleration_scale: float = 1.0

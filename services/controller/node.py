@@ -2,29 +2,27 @@
 
 Transport-agnostic (live `controller` service over Zenoh, or `orbitemu simulate` in-process). One node per robot.
 The frame-transformation block of Fig. 3 is `base_T_R` from the lab calibration; the satellite's velocity is
-carried along for the latency feed-forward in `ControllerCore`.
+carried along for the latency feed-forward in `ControllerCore`. Parameters come in as a `ControllerPlan`
+(`services.plan`): solver, gains, safety box, initial pose, backend.
 """
 
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 
 import numpy as np
 import pinocchio as pin
 
 from services.controller.backends.base import RobotBackend
-from services.controller.core import ControllerCore, ControllerParams, Target
+from services.controller.core import ControllerCore, ControlOutput, Target, make_solver
 from services.controller.ur10e import Ur10eModel, build_ur10e
 from services.core.frames import pose_mul, pose_of_se3, quat_of_rotation
-from services.core.ik import IKGains, IKSolver
-from services.core.ik_baselines import make_baseline
-from services.core.vfdm import VfdmParams, VfdmSolver, VirtualModelParams
-from services.interfaces.convert import pose_msg, pose_se3, twist_msg, vec
+from services.core.ik import IKSolver
+from services.interfaces.convert import gains_changes, gains_msg, pose_msg, pose_se3, twist_msg, vec
 from services.interfaces.keys import Keys
-from services.interfaces.lab import Lab
 from services.interfaces.messages import (
     EStop,
-    Gains,
     GainsReply,
     GainsRequest,
     Pose,
@@ -35,7 +33,7 @@ from services.interfaces.messages import (
     Time,
     Vector3,
 )
-from services.interfaces.scenario import Robot, Scenario
+from services.plan import ControllerPlan
 from services.runtime.bus import Bus, Latest
 from services.runtime.service import Node, arrived_this_period
 
@@ -47,43 +45,11 @@ TARGET_EVERY = 5
 HOLD_RUN_STATES = ("paused", "stopped")
 
 
-def ik_gains(g: object) -> IKGains:
-    """Scenario `[robot.gains]` → solver gains."""
-    return IKGains(
-        p_translation=g.p_trans, p_rotation=g.p_rot, d_translation=g.d_trans,  # type: ignore[attr-defined]
-        d_rotation=g.d_rot, error_scale=g.error_scale, iterations=g.iterations,  # type: ignore[attr-defined]
-    )
-
-
-def gains_msg(g: IKGains) -> Gains:
-    """Solver gains → message."""
-    return Gains(
-        p_trans=g.p_translation, p_rot=g.p_rotation, d_trans=g.d_translation, d_rot=g.d_rotation,
-        error_scale=g.error_scale, iterations=int(g.iterations),
-    )
-
-
-def make_solver(robot: Robot, model: Ur10eModel) -> IKSolver:
-    """The solver named by the scenario, with its gains and virtual model (Table 1 defaults)."""
-    g = robot.gains
-    gains = ik_gains(g)
-    if robot.solver == "vfdm":
-        vm = robot.virtual_model
-        params = VfdmParams(
-            variant=g.variant,
-            internal_dt_s=g.internal_dt_s,
-            velocity_damping=g.velocity_damping,
-            end_effector_frame=(g.control_frame == "tcp"),
-            virtual=VirtualModelParams(
-                end_effector_mass_kg=vm.end_effector_mass_kg,
-                end_effector_inertia_kgm2=vm.end_effector_inertia_kgm2,
-                link_mass_kg=vm.link_mass_kg,
-                link_inertia_ratio=vm.link_inertia_scale,
-            ),
-        )
-        return VfdmSolver(model.model, model.tcp_frame_id, model.limits, gains, params)
-    # On a robot the classical solvers get the same set-point limiter as the VFDM (never raw set-points).
-    return make_baseline(robot.solver, model.model, model.tcp_frame_id, model.limits, gains, limit_setpoints=True)
+def solver_for(plan: ControllerPlan, model: Ur10eModel) -> IKSolver:
+    """The solver the plan names, with its gains and parameters. On a robot the classical solvers get the same
+    set-point limiter as the VFDM (never raw set-points: `SolverPlan.baseline`)."""
+    sp = plan.solver
+    return make_solver(sp.name, model, sp.gains, sp.vfdm, sp.baseline)
 
 
 def pose_msg_floats(P: tuple[tuple[float, ...], tuple[float, ...]]) -> Pose:
@@ -130,21 +96,19 @@ class ControllerNode(Node):
         self,
         bus: Bus,
         keys: Keys,
-        scenario: Scenario,
-        lab: Lab,
-        robot_id: str,
-        backend_factory: object,
-        phase_s: float = 0.0016,
+        plan: ControllerPlan,
+        backend_factory: Callable[[Ur10eModel, np.ndarray], RobotBackend],
     ) -> None:
         self.bus, self.keys = bus, keys
+        self.plan = plan
+        robot_id = plan.robot_id
         self.ident = robot_id
-        self.phase_s = phase_s
-        self.robot_cfg = scenario.robot_by_id(robot_id)
-        self.sat = scenario.satellite_of_robot(robot_id)
-        self.rate_hz = self.robot_cfg.rate_hz
+        self.phase_s = plan.phase_s
+        self.sat_id = plan.sat_id
+        self.rate_hz = plan.rate_hz
         self.cycle_s = 1.0 / self.rate_hz
         self._servo_backlog_s = 0.0
-        self.base_T_R = lab.base_T_R(robot_id)
+        self.base_T_R = plan.base_T_R
         self.R_T_base = self.base_T_R.inverse()
         # Constant pieces of the frame transformations, cached (the arrays are pinocchio's own, so the products
         # with them are computed exactly as before).
@@ -152,27 +116,18 @@ class ControllerNode(Node):
         self._R_R_base = self.R_T_base.rotation
         self._R_T_base_f = pose_of_se3(self.R_T_base)
         self._zeros3 = np.zeros(3)
-        self.model = build_ur10e(lab.flange_T_com(robot_id))
+        self.model = build_ur10e(plan.flange_T_com)
         self._data = self.model.model.createData()
-        self.solver = make_solver(self.robot_cfg, self.model)
-        sf = self.robot_cfg.safety
-        self.core = ControllerCore(
-            self.model,
-            self.solver,
-            ControllerParams(
-                cycle_s=self.cycle_s, stale_timeout_s=sf.stale_timeout_s, workspace_min_m=sf.workspace_min_m,
-                workspace_max_m=sf.workspace_max_m,
-                **({"feedforward_s": sf.feedforward_s} if sf.feedforward_s > 0 else {}),
-            ),
-        )
-        seed = np.asarray(self.robot_cfg.q_seed_rad or lab.robot_by_id(robot_id).q_seed_rad, float)
+        self.solver = solver_for(plan, self.model)
+        self.core = ControllerCore(self.model, self.solver, plan.control)
+        seed = np.asarray(plan.q_seed_rad, float)
         base_T_tcp0 = self.base_T_R * pose_se3(
-            pose_msg(pin.SE3(pin.Quaternion(np.asarray(self.sat.orientation_xyzw)).matrix(),
-                             np.asarray(self.sat.position_m, float)))
+            pose_msg(pin.SE3(pin.Quaternion(np.asarray(plan.initial_orientation_xyzw)).matrix(),
+                             np.asarray(plan.initial_position_m, float)))
         )
-        q0 = initial_joints(self.model, base_T_tcp0, seed) if self.robot_cfg.start_at_target else seed
-        self.backend: RobotBackend = backend_factory(self.model, q0)  # type: ignore[operator]
-        self._sat_state = bus.latest(keys.sat_state(self.sat.id), SatelliteState)
+        q0 = initial_joints(self.model, base_T_tcp0, seed) if plan.start_at_target else seed
+        self.backend: RobotBackend = backend_factory(self.model, q0)
+        self._sat_state = bus.latest(keys.sat_state(self.sat_id), SatelliteState)
         self._estop = bus.latest(keys.estop, EStop)
         self._pub_state = bus.publisher(keys.robot_state(robot_id))
         self._pub_target = bus.publisher(keys.robot_target(robot_id))
@@ -183,10 +138,11 @@ class ControllerNode(Node):
         self._estop_engaged = False
         self._last_wrench_stamp = -1
         self.latency_s = 0.0
-        self.last_output = None
+        self.last_output: ControlOutput | None = None
         self._mode, self._reason = "holding", "no_target"
-        log.info("controller ready", extra={"robot": robot_id, "satellite": self.sat.id,
-                                            "solver": self.solver.name, "q0": np.round(q0, 4).tolist()})
+        log.info("controller ready", extra={"robot": robot_id, "satellite": self.sat_id, "scenario":
+                                            plan.scenario.label(), "solver": self.solver.name,
+                                            "q0": np.round(q0, 4).tolist()})
 
     # ---- gains queryable ---------------------------------------------------------------------------------------
     def gains_query(self, req: GainsRequest) -> GainsReply:
@@ -195,9 +151,7 @@ class ControllerNode(Node):
             return GainsReply(ok=True, gains=gains_msg(self.solver.gains))
         if req.op != "set":
             return GainsReply(ok=False, gains=gains_msg(self.solver.gains), message="op must be get or set")
-        names = {"p_trans": "p_translation", "p_rot": "p_rotation", "d_trans": "d_translation",
-                 "d_rot": "d_rotation", "error_scale": "error_scale", "iterations": "iterations"}
-        changes = {names[k]: getattr(req, k) for k in names if getattr(req, k) is not None}
+        changes = gains_changes(req)
         try:
             new = self.core.set_gains(**changes)
         except (ValueError, TypeError) as err:
@@ -249,7 +203,7 @@ class ControllerNode(Node):
         if rec is not None:
             st = rec.msg
             target = self._target(st)
-            fresh = now_s - st.timestamp.to_s() <= self.robot_cfg.safety.stale_timeout_s
+            fresh = now_s - st.timestamp.to_s() <= self.plan.control.stale_timeout_s
             if st.run_state in HOLD_RUN_STATES and fresh:  # a stale state says nothing: the core reports stale
                 hold = "paused"
             ws = st.wrench_stamp.to_ns() if st.wrench_stamp is not None else -1
@@ -290,7 +244,7 @@ class ControllerNode(Node):
             RobotState(
                 timestamp=stamp,
                 robot_id=self.ident,
-                sat_id=self.sat.id,
+                sat_id=self.sat_id,
                 q=q.tolist(),
                 dq=dq.tolist(),
                 q_cmd=out.q_cmd.tolist(),  # type: ignore[attr-defined]

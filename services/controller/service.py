@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
 
 import numpy as np
 
@@ -11,20 +12,21 @@ from services.controller.backends.sim import SimRobot
 from services.controller.node import ControllerNode
 from services.controller.ur10e import Ur10eModel
 from services.interfaces.keys import Keys
-from services.interfaces.lab import Lab, load_lab
-from services.interfaces.scenario import load_scenario
+from services.plan import ControllerPlan, Overrides, load_plan
 from services.runtime.service import ServiceConfig, run_node_service
 from services.runtime.zenoh_bus import ZenohBus
 
+BackendFactory = Callable[[Ur10eModel, np.ndarray], RobotBackend]
 
-def backend_factory(kind: str, lab: Lab, robot_id: str):
-    """A factory `(model, q0) -> RobotBackend` for the chosen backend."""
-    if kind == "sim":
+
+def backend_factory(plan: ControllerPlan) -> BackendFactory:
+    """A factory `(model, q0) -> RobotBackend` for the backend the plan chose."""
+    if plan.backend == "sim":
         return lambda model, q0: SimRobot(model, q0)
-    if kind == "ur_rtde":
+    if plan.backend == "ur_rtde":
         from services.controller.backends.ur_rtde import UrRtdeParams, UrRtdeRobot
 
-        cfg = lab.robot_by_id(robot_id).ur_rtde
+        cfg = plan.ur_rtde
 
         def make(_model: Ur10eModel, _q0: np.ndarray) -> RobotBackend:
             return UrRtdeRobot(UrRtdeParams(host=cfg.host, frequency_hz=cfg.frequency_hz,
@@ -32,7 +34,7 @@ def backend_factory(kind: str, lab: Lab, robot_id: str):
                                             watchdog_min_frequency_hz=cfg.watchdog_hz))
 
         return make
-    raise ValueError(f"unknown robot backend {kind!r} (allowed: sim, ur_rtde)")
+    raise ValueError(f"unknown robot backend {plan.backend!r} (allowed: sim, ur_rtde)")
 
 
 def _make(bus: ZenohBus, cfg: ServiceConfig, args: argparse.Namespace) -> ControllerNode:
@@ -40,20 +42,9 @@ def _make(bus: ZenohBus, cfg: ServiceConfig, args: argparse.Namespace) -> Contro
         raise ValueError("no scenario: pass --scenario NAME|PATH or set `scenario` in the config file")
     if not cfg.id:
         raise ValueError("no robot: pass --id ROBOT_ID or set `id` in the config file")
-    scenario = load_scenario(cfg.scenario)
-    lab = load_lab(cfg.lab or scenario.lab)
-    robot = scenario.robot_by_id(cfg.id)
-    kind = args.backend or robot.backend
-    factory = backend_factory(kind, lab, cfg.id)
-    if kind != "sim" and robot.start_at_target:
-        # a real robot is never teleported: it starts where it is and the controller takes it to the target
-        import msgspec
-
-        robot = msgspec.structs.replace(robot, start_at_target=False)
-        scenario = msgspec.structs.replace(
-            scenario, robot=[robot if r.id == robot.id else r for r in scenario.robot]
-        )
-    return ControllerNode(bus, Keys(cfg.key_prefix), scenario, lab, cfg.id, factory)
+    overrides = Overrides(robot_backend={cfg.id: args.backend} if args.backend else {})
+    plan = load_plan(cfg.scenario, cfg.lab, overrides).controller(cfg.id)
+    return ControllerNode(bus, Keys(cfg.key_prefix), plan, backend_factory(plan))
 
 
 def _extra(p: argparse.ArgumentParser) -> None:

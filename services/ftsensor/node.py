@@ -7,9 +7,12 @@ satellite.
 
 Backends:
 - `sim`: `SimSensor` (contact between the mockups, pushes, weight, bias, noise). Scripted pushes of the
-  scenario are "felt" here, integrated exactly over scenario time (`PushSchedule`).
-- `can`: the ATI Net CAN OEM driver over python-can. With `emulate=True` the ATI device emulator runs on an
-  in-process `virtual` bus and "feels" the same sim physics, so the whole pipeline runs over CAN frames.
+  scenario are "felt" here, integrated exactly over scenario time (`PushSchedule`), when the run plan says this
+  sensor feels them (`SensorPlan.pushes`; the ODS then does not apply them).
+- `can`: the ATI Net CAN OEM driver over python-can. With the `can_emulator` backend the ATI device emulator runs
+  on an in-process `virtual` bus and "feels" the same sim physics, so the whole pipeline runs over CAN frames.
+
+Parameters come in as a `SensorPlan` (`services.plan`).
 """
 
 from __future__ import annotations
@@ -23,7 +26,6 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from services.core.contact import ContactParams
 from services.core.frames import (
     Mat3,
     Pose3,
@@ -36,11 +38,11 @@ from services.core.frames import (
     pose_of_se3,
     quat_rotation,
 )
-from services.core.wrench import ProcessorConfig, WrenchProcessor
+from services.core.push import PushSchedule
+from services.core.wrench import WrenchProcessor
 from services.ftsensor.emulated_contact import StateContact
-from services.ftsensor.sim_backend import SimSensor, SimSensorParams
+from services.ftsensor.sim_backend import SimSensor
 from services.interfaces.keys import Keys
-from services.interfaces.lab import Lab
 from services.interfaces.messages import (
     SENSOR_COMMANDS,
     ContactWrench,
@@ -53,8 +55,7 @@ from services.interfaces.messages import (
     Vector3,
     Wrench,
 )
-from services.interfaces.scenario import Scenario
-from services.ods.wrench_input import Push, PushSchedule
+from services.plan import SensorPlan
 from services.runtime.bus import Bus, Inbox, Latest
 from services.runtime.service import Node
 
@@ -164,40 +165,6 @@ class CanBackend:
             bus.shutdown()
 
 
-def contact_params(scenario: Scenario) -> ContactParams:
-    """The Hunt–Crossley parameters of the scenario's `[contact]` table."""
-    c = scenario.contact
-    return ContactParams(stiffness=c.stiffness_npm, exponent=c.exponent, restitution=c.restitution,
-                         max_substep_s=c.max_substep_s)
-
-
-def sim_sensor_for(scenario: Scenario, lab: Lab, sensor_id: str, seed: int = 0) -> SimSensor:
-    """The `SimSensor` of a scenario's sensor (mockup box, payload, contact, bias, noise; seeded)."""
-    cfg = scenario.sensor_by_id(sensor_id)
-    sat = scenario.satellite_of_sensor(sensor_id)
-    lab_robot = lab.robot_by_id(sat.robot)
-    sim = cfg.sim
-    params = SimSensorParams(
-        box_size_m=np.asarray(sat.size_m, float),
-        mass_kg=lab_robot.payload_mass_kg if sim.gravity else 0.0,
-        gravity_lab=np.array([0.0, 0.0, -lab.lab.gravity_mps2]),
-        contact=contact_params(scenario),
-        force_bias_n=np.asarray(sim.bias_force_n, float),
-        torque_bias_nm=np.asarray(sim.bias_torque_nm, float),
-        force_noise_std_n=sim.noise_force_n,
-        torque_noise_std_nm=sim.noise_torque_nm,
-    )
-    return SimSensor(params, rng_seed=int(sim.seed) * 1_000_003 + seed + _stable_hash(sensor_id))
-
-
-def _stable_hash(text: str) -> int:
-    """A process-independent small hash (Python's hash() is salted per process)."""
-    h = 0
-    for ch in text.encode():
-        h = (h * 131 + ch) % 1_000_000_007
-    return h
-
-
 class FtSensorNode(Node):
     """One F/T sensor: reading, processing, raw + contact wrench publishing, tare/clear/push commands."""
 
@@ -207,22 +174,19 @@ class FtSensorNode(Node):
         self,
         bus: Bus,
         keys: Keys,
-        scenario: Scenario,
-        lab: Lab,
-        sensor_id: str,
+        plan: SensorPlan,
         backend_factory: Callable[[SimBackend], SimBackend | CanBackend] | None = None,
-        seed: int = 0,
-        phase_s: float = 0.0,
     ) -> None:
-        self.bus, self.keys, self.ident, self.phase_s = bus, keys, sensor_id, phase_s
-        self.cfg = scenario.sensor_by_id(sensor_id)
-        self.rate_hz = self.cfg.rate_hz
-        self.sat = scenario.satellite_of_sensor(sensor_id)
-        self.robot_id = self.sat.robot
-        lab_robot = lab.robot_by_id(self.robot_id)
-        self.lab_T_R = lab.lab_T_R()
-        self.lab_T_base = lab.lab_T_base(self.robot_id)
-        self.sensor_T_com = lab_robot.sensor_T_com.se3()
+        """`backend_factory(sim)`: the backend to read (default: the simulated physics `sim` itself)."""
+        sensor_id = plan.sensor_id
+        self.bus, self.keys, self.ident, self.phase_s = bus, keys, sensor_id, plan.phase_s
+        self.plan = plan
+        self.rate_hz = plan.rate_hz
+        self.sat_id = plan.sat_id
+        self.robot_id = plan.robot_id
+        self.lab_T_R = plan.lab_T_R
+        self.lab_T_base = plan.lab_T_base
+        self.sensor_T_com = plan.sensor_T_com
         self.com_T_sensor = self.sensor_T_com.inverse()
         # plain-float copies of the constant transforms (the hot path never builds an SE3)
         self._lab_T_R = pose_of_se3(self.lab_T_R)
@@ -230,28 +194,14 @@ class FtSensorNode(Node):
         self._R_R_lab = mat_t(self._lab_R_R)
         self._lab_T_base = pose_of_se3(self.lab_T_base)
         self._com_T_sensor = pose_of_se3(self.com_T_sensor)
-        self.pose_source = scenario.contact.pose_source
-        sim = SimBackend(sim_sensor_for(scenario, lab, sensor_id, seed), self.sensor_T_com, self.lab_T_R)
+        self.pose_source = plan.contact.pose_source
+        sim = SimBackend(SimSensor(plan.sim, rng_seed=plan.rng_seed), self.sensor_T_com, self.lab_T_R)
         self.backend = backend_factory(sim) if backend_factory is not None else sim
-        pr = self.cfg.processing
-        self.processor = WrenchProcessor(
-            ProcessorConfig(
-                sensor_T_com=self.sensor_T_com,
-                payload_mass_kg=lab_robot.payload_mass_kg,
-                payload_com_sensor_m=np.asarray(lab_robot.payload_com_m, float),
-                gravity_lab=np.array([0.0, 0.0, -lab.lab.gravity_mps2]),
-                cutoff_hz=pr.lowpass_hz or None,
-                force_limit_n=pr.overload_force_n,
-                torque_limit_nm=pr.overload_torque_nm,
-                tare_samples=pr.tare_samples,
-            )
-        )
+        self.processor = WrenchProcessor(plan.processing)
         self.processor.start_tare()
-        # pushes felt by a simulated sensor (scenario time); the ODS applies them itself otherwise
-        self.pushes = PushSchedule(
-            [[Push(p.t_s, p.duration_s, np.asarray(p.force_n), np.asarray(p.torque_nm)) for p in self.sat.push]]
-        )
-        self._has_pushes = bool(self.sat.push)  # no pushes: their mean wrench is zero, skip it
+        # the scripted pushes this sensor feels (scenario time), if the plan gave them to it (else the ODS's)
+        self.pushes = PushSchedule([list(plan.pushes)])
+        self._has_pushes = bool(plan.pushes)  # no pushes: their mean wrench is zero, skip it
         self._own_robot = bus.latest(keys.robot_state(self.robot_id), RobotState)
         # pose_source = "ods": the contact is a function of the ODS states (emulated_contact.py), identical in
         # both sensors of a pair; "actual": the SimSensor's own contact at the robots' actual TCP poses.
@@ -260,38 +210,38 @@ class FtSensorNode(Node):
         self._contact_other: Inbox[SatelliteState] | None = None
         self._contact_updated_ns = 0
         if self.pose_source == "ods":
-            other_sat = next((s for s in scenario.satellite if s.id != self.sat.id and s.robot), None)
+            other_sat = plan.contact.others[0] if plan.contact.others else None
             if other_sat is not None:
-                tick_s = 1.0 / scenario.ods.loop_hz  # the force acts in the ODS one tick later, for one tick
-                self._state_contact = StateContact(self.sat.id, np.asarray(self.sat.size_m, float), other_sat.id,
-                                                   np.asarray(other_sat.size_m, float), contact_params(scenario),
+                tick_s = plan.contact.ods_tick_s  # the force acts in the ODS one tick later, for one tick
+                self._state_contact = StateContact(self.sat_id, np.asarray(plan.size_m, float), other_sat[0],
+                                                   np.asarray(other_sat[1], float), plan.contact.params,
                                                    lead_s=tick_s, hold_s=tick_s)
-                self._contact_own = bus.inbox(keys.sat_state(self.sat.id), SatelliteState, maxlen=64)
-                self._contact_other = bus.inbox(keys.sat_state(other_sat.id), SatelliteState, maxlen=64)
+                self._contact_own = bus.inbox(keys.sat_state(self.sat_id), SatelliteState, maxlen=64)
+                self._contact_other = bus.inbox(keys.sat_state(other_sat[0]), SatelliteState, maxlen=64)
         # the own satellite's newest state (scenario time): the contact inbox's subscription serves it too
         self._own_sat: Latest[SatelliteState] | Inbox[SatelliteState] = (
             self._contact_own if self._contact_own is not None
-            else bus.latest(keys.sat_state(self.sat.id), SatelliteState)
+            else bus.latest(keys.sat_state(self.sat_id), SatelliteState)
         )
         # the other mockups, at their robots' actual TCP poses (pose_source = "actual" only: subscribed only then)
         self._others: list[tuple[tuple[float, ...], Latest[RobotState], Pose3]] = [
-            (tuple(np.asarray(s.size_m, float).reshape(3).tolist()), bus.latest(keys.robot_state(s.robot), RobotState),
-             pose_of_se3(lab.lab_T_base(s.robot)))
-            for s in scenario.satellite
-            if s.id != self.sat.id and s.robot and self._state_contact is None
+            (tuple(np.asarray(size, float).reshape(3).tolist()), bus.latest(keys.robot_state(robot), RobotState),
+             pose_of_se3(lab_T_base))
+            for _sat, size, robot, lab_T_base in plan.contact.others
+            if self._state_contact is None
         ]
-        pr = self.cfg.processing
-        self._deadband_f, self._deadband_t = pr.deadband_force_n, pr.deadband_torque_nm
+        self._deadband_f, self._deadband_t = plan.deadband_force_n, plan.deadband_torque_nm
         self._pub_raw = bus.publisher(keys.ft_raw(sensor_id))
-        self._pub_wrench = bus.publisher(keys.sat_wrench(self.sat.id))
+        self._pub_wrench = bus.publisher(keys.sat_wrench(self.sat_id))
         bus.queryable(keys.ft_command(sensor_id), SensorCommandRequest, self.command)
         self._t_scn_prev: float | None = None
         self.fault = ""
         self.faults = 0
         self.samples = 0
         self._last_fault_logged = ""
-        log.info("sensor ready", extra={"sensor": sensor_id, "backend": self.backend.name, "satellite": self.sat.id,
-                                        "contact_pose_source": self.pose_source})
+        log.info("sensor ready", extra={"sensor": sensor_id, "backend": self.backend.name, "satellite": self.sat_id,
+                                        "contact_pose_source": self.pose_source, "scenario": plan.scenario.label(),
+                                        "feels_pushes": bool(plan.pushes)})
 
     # ---- commands ---------------------------------------------------------------------------------------------
     def command(self, req: SensorCommandRequest) -> SensorCommandReply:
@@ -473,7 +423,7 @@ class FtSensorNode(Node):
         self.faults += int(bool(fault))
         self._pub_wrench.put(
             ContactWrench(
-                timestamp=stamp, sat_id=self.sat.id, sensor_id=self.ident,
+                timestamp=stamp, sat_id=self.sat_id, sensor_id=self.ident,
                 wrench=Wrench(force=_ZERO3, torque=_ZERO3) if fault else Wrench(
                     force=Vector3(force_R[0], force_R[1], force_R[2]),
                     torque=Vector3(torque_R[0], torque_R[1], torque_R[2])),
@@ -486,7 +436,7 @@ class FtSensorNode(Node):
         """ok / faulty, with counters."""
         return ("faulty" if self.fault else "ok"), self.fault, {
             "backend": self.backend.name, "samples": self.samples, "faulty_samples": self.faults,
-            "filter_delay_ms": round(self.processor.delay_s * 1e3, 3), "satellite": self.sat.id,
+            "filter_delay_ms": round(self.processor.delay_s * 1e3, 3), "satellite": self.sat_id,
         }
 
     def close(self) -> None:

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
 
 from services.ftsensor.node import CanBackend, FtSensorNode, SimBackend
 from services.interfaces.keys import Keys
-from services.interfaces.lab import LabSensor, load_lab
-from services.interfaces.scenario import load_scenario
+from services.interfaces.lab import LabSensor
+from services.plan import Overrides, SensorPlan, load_plan
 from services.runtime.service import ServiceConfig, run_node_service
 from services.runtime.zenoh_bus import ZenohBus
 
@@ -37,29 +38,46 @@ def can_backend(cal: LabSensor, emulate: bool, physics: SimBackend) -> CanBacken
     return CanBackend(driver, emulator, physics if emulate else None)
 
 
+def backend_factory(plan: SensorPlan) -> Callable[[SimBackend], SimBackend | CanBackend] | None:
+    """The backend the plan chose, as a factory of the node's simulated physics (None: the simulation itself)."""
+    if plan.backend == "sim":
+        return None
+    cal = plan.can
+    if cal is None:
+        raise ValueError(f"sensor {plan.sensor_id}: backend {plan.backend} needs the sensor in the lab file")
+    emulate = plan.backend == "can_emulator"
+
+    def factory(sim: SimBackend) -> CanBackend:
+        return can_backend(cal, emulate, sim)
+
+    return factory
+
+
+def overrides_from_args(sensor_id: str, backend: str, can_emulator: bool) -> Overrides:
+    """The plan overrides of `--backend` / `--can-emulator` for one sensor."""
+    if can_emulator and backend not in ("", "can"):
+        raise ValueError("--can-emulator needs --backend can (or a scenario sensor with backend can)")
+    kind = "can_emulator" if can_emulator else backend
+    return Overrides(sensor_backend={sensor_id: kind} if kind else {})
+
+
 def _make(bus: ZenohBus, cfg: ServiceConfig, args: argparse.Namespace) -> FtSensorNode:
     if not cfg.scenario:
         raise ValueError("no scenario: pass --scenario NAME|PATH or set `scenario` in the config file")
     if not cfg.id:
         raise ValueError("no sensor: pass --id SENSOR_ID or set `id` in the config file")
-    scenario = load_scenario(cfg.scenario)
-    lab = load_lab(cfg.lab or scenario.lab)
-    kind = args.backend or scenario.sensor_by_id(cfg.id).backend
-    factory = None
-    if kind == "can":
-        cal = lab.sensor_by_id(cfg.id)
-
-        def factory(sim: SimBackend) -> CanBackend:
-            return can_backend(cal, args.can_emulator, sim)
-
-    return FtSensorNode(bus, Keys(cfg.key_prefix), scenario, lab, cfg.id, factory, seed=args.seed)
+    ov = overrides_from_args(cfg.id, args.backend, args.can_emulator)
+    plan = load_plan(cfg.scenario, cfg.lab, Overrides(sensor_backend=ov.sensor_backend, seed=args.seed))
+    sensor = plan.sensor(cfg.id)
+    return FtSensorNode(bus, Keys(cfg.key_prefix), sensor, backend_factory(sensor))
 
 
 def _extra(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", default="", choices=["", "sim", "can"], help="sensor backend (default: scenario's)")
     p.add_argument("--can-emulator", action="store_true",
                    help="with --backend can: talk CAN to the in-process ATI device emulator on a virtual bus "
-                        "(it feels the simulated contact physics) instead of the lab's bus")
+                        "(it feels the simulated contact physics and the scripted pushes) instead of the lab's bus; "
+                        "run the ODS with --sensor-backend ID=can_emulator so that it does not apply them too")
     p.add_argument("--seed", type=int, default=0, help="seed of the simulated sensor noise")
 
 

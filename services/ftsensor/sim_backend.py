@@ -17,30 +17,10 @@ import pinocchio as pin
 
 from services.core.contact import ContactModel, ContactParams, ContactWrenches
 from services.core.frames import Mat3, Pose3, Vec3, act_force, mat_t, mat_vec, pose_mul
+from services.core.push import Push
 from services.core.wrench import STANDARD_GRAVITY_LAB, gravity_wrench_floats
 
 __all__ = ["OtherBody", "Push", "SimSensor", "SimSensorParams", "SimSensorReading"]
-
-
-@dataclass(frozen=True)
-class Push:
-    """A wrench applied at the mockup COM for [start_s, start_s + duration_s).
-
-    Attributes:
-        force_n [N], torque_nm [N·m]: the wrench on the mockup, at its COM.
-        start_s [s], duration_s [s]: when (same clock as `now_s`).
-        frame: axes of force/torque: "R" (CW frame, scripted pushes) or "lab" (operator pushes).
-    """
-
-    force_n: np.ndarray
-    torque_nm: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    start_s: float = 0.0
-    duration_s: float = 0.0
-    frame: Literal["R", "lab"] = "R"
-
-    def active(self, now_s: float) -> bool:
-        """True while the push acts."""
-        return self.start_s <= now_s < self.start_s + self.duration_s
 
 
 @dataclass(frozen=True)
@@ -69,7 +49,7 @@ class SimSensorParams:
         contact: Hunt–Crossley parameters for the pair.
         force_bias_n, torque_bias_nm: constant sensor offsets [N], [N·m] (sensor axes).
         force_noise_std_n, torque_noise_std_nm: Gaussian white-noise standard deviations per axis.
-        pushes: scripted pushes (usually frame "R").
+        pushes: pushes felt from the start (`services.core.push.Push`; scripted ones in frame "R").
     """
 
     box_size_m: np.ndarray = field(default_factory=lambda: np.array([0.2, 0.2, 0.1]))
@@ -130,14 +110,16 @@ class SimSensor:
         duration_s: float,
         frame: Literal["R", "lab"] = "lab",
     ) -> Push:
-        """Schedule an operator push of `magnitude_n` [N] along `direction` (normalised) at the COM."""
+        """Schedule an operator push of `magnitude_n` [N] along `direction` (normalised) at the COM, from
+        `start_s` for `duration_s` > 0 [s]."""
         d = np.asarray(direction, dtype=float).reshape(3)
         norm = float(np.linalg.norm(d))
-        if norm == 0.0 or magnitude_n < 0.0 or duration_s < 0.0:
+        if norm == 0.0 or not magnitude_n >= 0.0 or not duration_s > 0.0:
             raise ValueError(
-                f"need a non-zero direction and magnitude, duration >= 0; got {d}, {magnitude_n}"
+                f"need a non-zero direction, a magnitude >= 0 and a duration > 0; got {d}, {magnitude_n}, "
+                f"{duration_s}"
             )
-        push = Push(magnitude_n * d / norm, np.zeros(3), start_s, duration_s, frame)
+        push = Push(start_s, duration_s, tuple((magnitude_n * d / norm).tolist()), (0.0, 0.0, 0.0), frame)
         self._pushes.append(push)
         return push
 

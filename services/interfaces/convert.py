@@ -6,7 +6,8 @@ import numpy as np
 import pinocchio as pin
 
 from services.core.frames import quat_of_rotation, quat_rotation
-from services.interfaces.messages import Pose, Quaternion, Twist, Vector3, Wrench
+from services.core.ik import IKGains
+from services.interfaces.messages import Gains, GainsRequest, Pose, Quaternion, Twist, Vector3, Wrench
 
 
 def vec(v: Vector3) -> np.ndarray:
@@ -61,3 +62,25 @@ def wrench_msg(force: np.ndarray, torque: np.ndarray) -> Wrench:
 def all_finite(*arrays: np.ndarray) -> bool:
     """True if every number in every array is finite."""
     return all(bool(np.all(np.isfinite(a))) for a in arrays)
+
+
+# ---- gains: the core's `IKGains` ↔ the wire's `Gains` (the one boundary where they are converted) -----------------
+
+#: Wire / file name of each gain (messages.Gains, GainsRequest, `[robot.gains]`) → the core's `IKGains` field.
+GAIN_FIELDS: dict[str, str] = {
+    "p_trans": "p_translation", "p_rot": "p_rotation", "d_trans": "d_translation", "d_rot": "d_rotation",
+    "error_scale": "error_scale", "iterations": "iterations",
+}
+
+
+def gains_msg(g: IKGains) -> Gains:
+    """Solver gains (core) → the `Gains` message."""
+    return Gains(
+        p_trans=g.p_translation, p_rot=g.p_rotation, d_trans=g.d_translation, d_rot=g.d_rotation,
+        error_scale=g.error_scale, iterations=int(g.iterations),
+    )
+
+
+def gains_changes(req: GainsRequest) -> dict[str, float | int]:
+    """The gains a `set` request changes, by the core's field names (`IKGains`)."""
+    return {core: getattr(req, wire) for wire, core in GAIN_FIELDS.items() if getattr(req, wire) is not None}

@@ -3,6 +3,11 @@
 A scenario says *what* is emulated (satellites, their initial state in R, scripted pushes, gains of Table 1,
 contact physics); the lab file (`services.interfaces.lab`) says *where* things are in the lab. Units are SI and
 part of every key name.
+
+A scenario struct carries only what the user wrote: a key the core that uses it has a default for is `None`
+when absent, and `services.plan.compile_plan` fills in that core's default (gains and virtual model:
+`IKGains`/`VfdmParams`; safety: `ControllerParams`; contact: `ContactParams`). Only `services.plan`, the
+interfaces and the command-line entry points read a `Scenario`; every block gets its plan.
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ from typing import Annotated, Literal
 
 import msgspec
 
+from services.core.push import Push
 from services.interfaces.keys import check_id
 from services.interfaces.tomlconfig import load
 
@@ -69,19 +75,6 @@ class Ods(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
             )
 
 
-class Push(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
-    """`[[satellite.push]]`: a scripted external wrench at the COM, in R axes."""
-
-    t_s: NonNeg
-    duration_s: Pos
-    force_n: Vec3 = (0.0, 0.0, 0.0)
-    torque_nm: Vec3 = (0.0, 0.0, 0.0)
-
-    def __post_init__(self) -> None:
-        _finite("force_n", self.force_n)
-        _finite("torque_nm", self.torque_nm)
-
-
 class Satellite(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """`[[satellite]]`: one satellite, its body, initial state in R, and the hardware that emulates it."""
 
@@ -95,6 +88,7 @@ class Satellite(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     angular_velocity_radps: Vec3 = (0.0, 0.0, 0.0)
     robot: str = ""
     sensor: str = ""
+    #: `[[satellite.push]]`: scripted external wrenches at the COM, R axes, scenario time (`services.core.push`)
     push: list[Push] = msgspec.field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -108,43 +102,53 @@ class Satellite(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
         _unit_quat("orientation_xyzw", self.orientation_xyzw)
         if self.sensor and not self.robot:
             raise ValueError("sensor: a sensor needs a robot to ride on (set `robot` too)")
+        for j, p in enumerate(self.push):
+            if p.frame != "R":
+                raise ValueError(f"push: push[{j}].frame: scripted pushes are given in R axes")
 
 
 class Gains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
-    """`[robot.gains]`: VFDM controller gains (paper eq. 13, Table 1)."""
+    """`[robot.gains]`: VFDM controller gains (paper eq. 13, Table 1). Absent = `IKGains` / `VfdmParams` default."""
 
-    p_trans: NonNeg = 10.0
-    p_rot: NonNeg = 1.0
-    d_trans: NonNeg = 0.0
-    d_rot: NonNeg = 0.0
-    error_scale: NonNeg = 1.0
-    iterations: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 10
+    p_trans: NonNeg | None = None
+    p_rot: NonNeg | None = None
+    d_trans: NonNeg | None = None
+    d_rot: NonNeg | None = None
+    error_scale: NonNeg | None = None
+    iterations: Annotated[int, msgspec.Meta(ge=1, le=1000)] | None = None
     #: VFDM internal step [s]; None = the variant's default (paper 0.44 s, accumulating 0.02 s; docs/controller.md)
     internal_dt_s: Annotated[float, msgspec.Meta(gt=0, le=1.0)] | None = None
-    variant: Literal["paper", "accumulating"] = "paper"
-    velocity_damping: Annotated[float, msgspec.Meta(ge=0, le=1)] = 0.9
+    variant: Literal["paper", "accumulating"] | None = None
+    velocity_damping: Annotated[float, msgspec.Meta(ge=0, le=1)] | None = None
     control_frame: Literal["base", "tcp"] = "base"
 
 
 class VirtualModel(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
-    """`[robot.virtual_model]`: virtual inertias of the VFDM (Table 1)."""
+    """`[robot.virtual_model]`: virtual inertias of the VFDM (Table 1). Absent = `VirtualModelParams` default."""
 
-    end_effector_mass_kg: Pos = 1.0
-    end_effector_inertia_kgm2: Pos = 1.0
-    link_mass_kg: Pos = 0.01
-    link_inertia_scale: Pos = 1e-6
+    end_effector_mass_kg: Pos | None = None
+    end_effector_inertia_kgm2: Pos | None = None
+    link_mass_kg: Pos | None = None
+    link_inertia_scale: Pos | None = None
 
 
 class Safety(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
-    """`[robot.safety]`: when the controller holds (the paper's "safety limit stop")."""
+    """`[robot.safety]`: when the controller holds (the paper's "safety limit stop"). Absent = the default of
+    `ControllerParams` (services/controller/core.py)."""
 
-    stale_timeout_s: Pos = 0.1
-    workspace_min_m: Vec3 = (-1.3, -1.3, -0.5)
-    workspace_max_m: Vec3 = (1.3, 1.3, 1.5)
-    feedforward_s: NonNeg = 0.0
+    stale_timeout_s: Pos | None = None
+    workspace_min_m: Vec3 | None = None
+    workspace_max_m: Vec3 | None = None
+    #: latency feed-forward horizon [s]; absent = the controller's default (the sim servo lag)
+    feedforward_s: NonNeg | None = None
 
     def __post_init__(self) -> None:
-        if any(lo >= hi for lo, hi in zip(self.workspace_min_m, self.workspace_max_m, strict=True)):
+        for key in ("workspace_min_m", "workspace_max_m"):
+            v = getattr(self, key)
+            if v is not None:
+                _finite(key, v)
+        lo, hi = self.workspace_min_m, self.workspace_max_m
+        if lo is not None and hi is not None and any(a >= b for a, b in zip(lo, hi, strict=True)):
             raise ValueError("workspace_max_m: every component must exceed workspace_min_m")
 
 
@@ -182,7 +186,7 @@ class SensorSim(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
 class SensorProcessing(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """`[sensor.processing]`: wrench processing (tare, gravity compensation, filter, limits)."""
 
-    tare_samples: Annotated[int, msgspec.Meta(ge=100)] = 100
+    tare_samples: Annotated[int, msgspec.Meta(ge=100)] | None = None
     lowpass_hz: NonNeg = 0.0
     overload_force_n: Pos = 200.0
     overload_torque_nm: Pos = 20.0
@@ -207,12 +211,13 @@ class Sensor(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
 
 
 class Contact(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
-    """`[contact]`: Hunt–Crossley contact between mockups in the sim sensors (PHYSICS_NOTES, Contact)."""
+    """`[contact]`: Hunt–Crossley contact between mockups in the sim sensors (docs/physics.md, Contact).
+    Absent = the default of `ContactParams` (services/core/contact.py)."""
 
-    stiffness_npm: Pos = 1.0e3
-    exponent: Annotated[float, msgspec.Meta(ge=1.0, le=2.0)] = 1.0
-    restitution: Annotated[float, msgspec.Meta(gt=0.0, lt=1.0)] = 0.2
-    max_substep_s: Annotated[float, msgspec.Meta(gt=0, le=0.01)] = 0.0005
+    stiffness_npm: Pos | None = None
+    exponent: Annotated[float, msgspec.Meta(ge=1.0, le=2.0)] | None = None
+    restitution: Annotated[float, msgspec.Meta(gt=0.0, lt=1.0)] | None = None
+    max_substep_s: Annotated[float, msgspec.Meta(gt=0, le=0.01)] | None = None
     #: Where the simulated sensors place the mockups for contact: the robots' actual TCP poses ("actual", the
     #: physical truth of a HIL lab, delayed by the servo lag) or the satellites' ODS poses at this instant
     #: ("ods", the undelayed emulated poses). See docs/ftsensor.md for the measured effect on restitution.

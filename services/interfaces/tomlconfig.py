@@ -7,6 +7,7 @@ Structs declare their constraints with `msgspec.Meta` and `__post_init__`; a `__
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import typing
 from pathlib import Path
@@ -57,7 +58,10 @@ def _explain(file: str, err: Exception, typ: Any = None) -> ConfigError:
         path = f"{path}.{keyed['key']}" if path else keyed["key"]
         msg = keyed["msg"]
     if msg.startswith("Invalid enum value") and typ is not None:
-        allowed = typing.get_args(_field_type(typ, path))
+        ftype = _field_type(typ, path)
+        if typing.get_origin(ftype) in (typing.Union, type(int | None)):  # an optional key: its Literal
+            ftype = next((a for a in typing.get_args(ftype) if a is not type(None)), None)
+        allowed = typing.get_args(ftype)
         if allowed:
             msg = f"{msg} (allowed: {', '.join(repr(a) for a in allowed)})"
     if msg.startswith("Object missing required field"):
@@ -67,14 +71,62 @@ def _explain(file: str, err: Exception, typ: Any = None) -> ConfigError:
     return ConfigError(file, path, msg)
 
 
+def _unknown_dataclass_key(raw: Any, typ: Any, path: str = "") -> str | None:
+    """The dotted path of the first key of `raw` that a dataclass in `typ` does not declare, or None.
+
+    msgspec forbids unknown keys for Structs (`forbid_unknown_fields`) but ignores them for dataclasses (the
+    core types a file may use directly, such as `services.core.push.Push`): this walk makes those strict too."""
+    origin = typing.get_origin(typ)
+    if origin is typing.Annotated:
+        return _unknown_dataclass_key(raw, typing.get_args(typ)[0], path)
+    if origin in (typing.Union, type(int | None)):
+        for arg in typing.get_args(typ):
+            if arg is not type(None):
+                found = _unknown_dataclass_key(raw, arg, path)
+                if found:
+                    return found
+        return None
+    if origin in (list, tuple) and isinstance(raw, list):
+        args = [a for a in typing.get_args(typ) if a is not Ellipsis]
+        if len(args) == 1:
+            for i, item in enumerate(raw):
+                found = _unknown_dataclass_key(item, args[0], f"{path}[{i}]")
+                if found:
+                    return found
+        return None
+    if not isinstance(raw, dict) or not isinstance(typ, type):
+        return None
+    try:
+        hints = typing.get_type_hints(typ, include_extras=True)
+    except (TypeError, NameError):
+        return None
+    if dataclasses.is_dataclass(typ):
+        names = {f.name for f in dataclasses.fields(typ)}
+        for key in raw:
+            if key not in names:
+                return f"{path}.{key}" if path else key
+    elif not issubclass(typ, msgspec.Struct):
+        return None
+    for key, value in raw.items():
+        if key in hints:
+            found = _unknown_dataclass_key(value, hints[key], f"{path}.{key}" if path else key)
+            if found:
+                return found
+    return None
+
+
 def loads(text: str, typ: type[T], file: str = "<string>") -> T:
     """Parse TOML text into `typ`, strictly."""
     try:
-        return msgspec.toml.decode(text, type=typ)
+        out = msgspec.toml.decode(text, type=typ)
     except msgspec.ValidationError as err:
         raise _explain(file, err, typ) from None
     except msgspec.DecodeError as err:
         raise ConfigError(file, "", f"not valid TOML: {err}") from None
+    unknown = _unknown_dataclass_key(msgspec.toml.decode(text), typ)
+    if unknown:
+        raise ConfigError(file, unknown, "unknown key (check the spelling; see the example files for the allowed keys)")
+    return out
 
 
 def load(path: str | Path, typ: type[T]) -> T:

@@ -6,20 +6,23 @@ clock step by step (`step_s` grid), catching up after a late tick, so live and s
 same steps.
 
 Wrenches: every satellite with a sensor takes its contact wrench from `emu/sat/{sat}/wrench` (zero-order hold,
-stale after `wrench_timeout_s`, faulty or non-finite ones rejected). Scripted pushes are applied here only for
-satellites whose sensor is not simulated; a simulated sensor "feels" them instead, so they travel the whole
-loop like an operator's hand.
+stale after `wrench_timeout_s`, faulty or non-finite ones rejected). The external forces are a list of force
+sources (`services.ods.forces`: held contact wrench, contact packets, scripted pushes). Scripted pushes are
+applied here only where the run plan says so (`SatellitePlan.push_applier`: no sensor feels them); a sensor that
+feels them measures them instead, so they travel the whole loop like an operator's hand.
+
+Parameters come in as an `OdsPlan` (`services.plan`); `load` compiles the new scenario's plan through the
+node's `loader` (the same lab and overrides it was started with).
 """
 
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-from services.core.attitude import box_inertia
-from services.core.orbit import mean_motion
 from services.interfaces.convert import pose_msg_xyzw
 from services.interfaces.keys import Keys
 from services.interfaces.messages import (
@@ -33,10 +36,11 @@ from services.interfaces.messages import (
     Vector3,
     Wrench,
 )
-from services.interfaces.scenario import Scenario, load_scenario
-from services.ods.engine import OdsEngine, SatelliteSpec
-from services.ods.wrench_input import ContactPackets, Push, PushSchedule, WrenchInput
-from services.runtime.bus import Bus, Inbox
+from services.interfaces.tomlconfig import ConfigError
+from services.ods.engine import OdsEngine
+from services.ods.forces import external_forces
+from services.plan import OdsPlan, load_plan
+from services.runtime.bus import Bus, Inbox, Publisher
 from services.runtime.service import Node, arrived_this_period
 
 log = logging.getLogger("orbitemu.ods")
@@ -54,25 +58,6 @@ PACKET_WAIT_S = 1.5
 MAX_CATCHUP_STEPS = 200
 
 
-def satellite_specs(scenario: Scenario) -> list[SatelliteSpec]:
-    """Engine specs from the scenario's [[satellite]] tables (inertia from the box if not given)."""
-    specs = []
-    for s in scenario.satellite:
-        inertia = np.asarray(s.inertia_kgm2, float) if s.inertia_kgm2 else box_inertia(s.mass_kg, s.size_m)
-        specs.append(
-            SatelliteSpec(
-                id=s.id,
-                mass_kg=s.mass_kg,
-                inertia_kgm2=np.asarray(inertia, float),
-                position_m=np.asarray(s.position_m, float),
-                velocity_mps=np.asarray(s.velocity_mps, float),
-                orientation_xyzw=np.asarray(s.orientation_xyzw, float),
-                angular_velocity_radps=np.asarray(s.angular_velocity_radps, float),
-            )
-        )
-    return specs
-
-
 @dataclass(frozen=True)
 class Peer:
     """A service the ODS depends on (its liveliness gates start and pauses the run when lost)."""
@@ -87,49 +72,41 @@ class OdsNode(Node):
     service = "ods"
     ident = "ods"
 
-    def __init__(self, bus: Bus, keys: Keys, scenario: Scenario, scenario_name: str = "", phase_s: float = 0.0008):
+    def __init__(self, bus: Bus, keys: Keys, plan: OdsPlan,
+                 loader: Callable[[str], OdsPlan] | None = None) -> None:
+        """`plan`: what to run; `loader(name)`: the plan of another scenario for `load` (default: that scenario in
+        its own lab, run as the files say)."""
         self.bus, self.keys = bus, keys
-        self.phase_s = phase_s
+        self.loader: Callable[[str], OdsPlan] = loader or (lambda name: load_plan(name).ods)
         self._inboxes: dict[str, Inbox[ContactWrench]] = {}
-        self._pubs: dict[str, object] = {}
+        self._pubs: dict[str, Publisher] = {}
         self.pause_reason = ""
         #: Start by itself once every peer is alive (`orbitemu ods --start`).
         self.autostart = False
-        self._load(scenario, scenario_name)
+        self._load(plan)
         bus.queryable(keys.ods_control, OdsControlRequest, self.control)
 
     # ---- scenario -------------------------------------------------------------------------------------------
-    def _load(self, scenario: Scenario, name: str) -> None:
-        self.scenario, self.scenario_name = scenario, name or scenario.scenario.name
-        ods = scenario.ods
-        self.rate_hz = ods.loop_hz
-        self.step_ns = round(ods.step_s * 1e9)
-        self.steps_per_tick = max(1, round(1.0 / (ods.loop_hz * ods.step_s)))
-        self.omega = mean_motion(scenario.orbit.altitude_m)
-        self.engine = OdsEngine(satellite_specs(scenario), self.omega, ods.step_s)
-        n = len(scenario.satellite)
-        self.wrenches = WrenchInput(n, ods.wrench_timeout_s, ods.force_scale, ods.torque_scale)
-        self.packets = ContactPackets(n, ods.force_scale, ods.torque_scale)
-        sensors = {x.id: x for x in scenario.sensor}
-        self._direct_push = [not (s.sensor and sensors[s.sensor].backend == "sim") for s in scenario.satellite]
-        self.pushes = PushSchedule(
-            [
-                [Push(p.t_s, p.duration_s, np.asarray(p.force_n), np.asarray(p.torque_nm)) for p in s.push]
-                if direct
-                else []
-                for s, direct in zip(scenario.satellite, self._direct_push, strict=True)
-            ]
-        )
-        self.peers = [Peer("controller", s.robot) for s in scenario.satellite if s.robot] + [
-            Peer("ftsensor", s.sensor) for s in scenario.satellite if s.sensor
-        ]
-        for i, s in enumerate(scenario.satellite):
+    def _load(self, plan: OdsPlan) -> None:
+        self.plan = plan
+        self.scenario_name = plan.scenario.name
+        self.phase_s = plan.phase_s
+        self.rate_hz = plan.loop_hz
+        self.step_ns = round(plan.step_s * 1e9)
+        self.steps_per_tick = max(1, round(1.0 / (plan.loop_hz * plan.step_s)))
+        self.omega = plan.omega_radps
+        self.engine = OdsEngine(plan.specs, self.omega, plan.step_s)
+        n = len(plan.satellites)
+        self.forces = external_forces(plan)
+        self.wrenches = self.forces.held.input
+        self.packets = self.forces.packets.packets
+        self.peers = [Peer(service, ident) for service, ident in plan.peers]
+        for s in plan.satellites:
             if s.sensor and s.id not in self._inboxes:
                 self._inboxes[s.id] = self.bus.inbox(self.keys.sat_wrench(s.id), ContactWrench, maxlen=512)
             if s.id not in self._pubs:
                 self._pubs[s.id] = self.bus.publisher(self.keys.sat_state(s.id))
-            del i
-        self._sat_index = {s.id: i for i, s in enumerate(scenario.satellite)}
+        self._sat_index = {s.id: i for i, s in enumerate(plan.satellites)}
         self.run_state = "loaded"
         self.pause_reason = ""
         self._steps_done = 0
@@ -150,8 +127,9 @@ class OdsNode(Node):
         self.lost_peer_events = 0
         log.info(
             "scenario loaded",
-            extra={"scenario": self.scenario_name, "satellites": n, "omega_radps": self.omega,
-                   "force_scale": ods.force_scale, "torque_scale": ods.torque_scale, "step_s": ods.step_s},
+            extra={"scenario": plan.scenario.label(), "satellites": n, "omega_radps": self.omega,
+                   "force_scale": plan.force_scale, "torque_scale": plan.torque_scale, "step_s": plan.step_s,
+                   "pushes_applied_here": [s.id for s in plan.satellites if s.push_applier == "ods"]},
         )
 
     # ---- control (queryable; runs on the node thread) ---------------------------------------------------------
@@ -180,10 +158,10 @@ class OdsNode(Node):
             if self.run_state == "running":
                 return self._reply(False, "pause or stop before loading another scenario")
             try:
-                sc = load_scenario(req.scenario or self.scenario_name)
-            except (ValueError, FileNotFoundError) as err:
-                return self._reply(False, str(err))
-            self._load(sc, req.scenario or self.scenario_name)
+                plan = self.loader(req.scenario or self.scenario_name)
+            except (ConfigError, ValueError, FileNotFoundError, KeyError) as err:
+                return self._reply(False, str(err).strip('"'))
+            self._load(plan)
             return self._reply(True, f"loaded {self.scenario_name}")
         if cmd in ("start", "resume"):
             if self.run_state == "running":
@@ -220,8 +198,7 @@ class OdsNode(Node):
 
     def _reset(self) -> None:
         self.engine.reset()
-        self.wrenches.clear()
-        self.packets.clear()
+        self.forces.reset()
         self._in_contact = [False] * len(self._in_contact)
         self._steps_done = 0
         self.run_state, self.pause_reason = "loaded", ""
@@ -247,7 +224,7 @@ class OdsNode(Node):
             self.control(OdsControlRequest(command="start"))
         if self.run_state == "running":
             missing = self.missing_peers()
-            if missing and self.scenario.ods.pause_on_peer_loss:
+            if missing and self.plan.pause_on_peer_loss:
                 self.lost_peer_events += 1
                 self._pause(f"lost {', '.join(missing)}")
         for sat_id, inbox in self._inboxes.items():
@@ -259,17 +236,13 @@ class OdsNode(Node):
                     self._wrench_stamp[i] = msg.source_stamp
                 f, t = w.force, w.torque
                 fa, ta = np.array((f.x, f.y, f.z)), np.array((t.x, t.y, t.z))
-                if msg.apply_from_s is None:  # a measured wrench: zero-order hold with staleness
-                    self.wrenches.submit(i, rec.recv_ns * 1e-9, fa, ta, msg.faulty)
-                    self._in_contact[i] = False
-                elif not msg.faulty:  # an emulated contact impulse: applied exactly once, for its interval
-                    self.packets.add(i, msg.apply_from_s, msg.apply_for_s, fa, ta)
-                    self._in_contact[i] = True
-                else:
-                    self._in_contact[i] = False
-        force, torque = self.wrenches.current(now_s)
+                # a measured wrench is held; an emulated contact impulse is applied exactly once, for its interval
+                routed = self.forces.route(i, rec.recv_ns * 1e-9, fa, ta, msg.faulty, msg.apply_from_s,
+                                           msg.apply_for_s)
+                self._in_contact[i] = routed == "packet"
+        self.forces.sample(now_s)
         self._stale = self.wrenches.stale
-        if np.count_nonzero(force) or np.count_nonzero(torque):  # = .any(), without its Python wrapper
+        if self.forces.held.active():
             self._last_active_ns = now_ns
         if self.run_state == "running" and self._origin_ns is not None:
             target = (now_ns - self._origin_ns) // self.step_ns
@@ -278,32 +251,22 @@ class OdsNode(Node):
                 self.slipped_steps += todo - MAX_CATCHUP_STEPS
                 self._origin_ns += (todo - MAX_CATCHUP_STEPS) * self.step_ns
                 todo = MAX_CATCHUP_STEPS
-            step_s = self.scenario.ods.step_s
-            n_sats = len(self._applied_f)
+            step_s = self.plan.step_s
             if any(self._in_contact):  # emulated contact: one tick at a time (regular 2 ms contact packets);
                 todo = min(todo, self.steps_per_tick)  # scenario time catches up with the clock afterwards
             for _ in range(max(todo, 0)):
                 t0 = self._steps_done * step_s
                 if self._must_wait_for_packet(t0, now_ns):
                     break  # the rest of the steps are caught up on a later tick
-                pf, pt = self.pushes.mean_wrench(t0, t0 + step_s)
-                np.add(force, pf, out=self._applied_f)
-                np.add(torque, pt, out=self._applied_t)
-                if self.packets.pending():  # emulated contact impulses due now
-                    for i in range(n_sats):
-                        pk = self.packets.take(i, t0, step_s)
-                        if pk is not None:
-                            self._applied_f[i] += pk[0]
-                            self._applied_t[i] += pk[1]
-                            self._last_active_ns = now_ns
-                if np.count_nonzero(pf):
+                # held wrench + scripted pushes + contact packets due over this step (services.ods.forces)
+                if self.forces.step(t0, step_s, self._applied_f, self._applied_t):
                     self._last_active_ns = now_ns
                 self.engine.step(self._applied_f, self._applied_t)
                 self._steps_done += 1
         active = now_ns - self._last_active_ns < ACTIVE_WRENCH_HOLD_S * 1e9
         if active or now_ns >= self._next_pub_ns:
             self._publish(now_ns)
-            period = round(1e9 / self.scenario.ods.publish_hz)
+            period = round(1e9 / self.plan.publish_hz)
             self._next_pub_ns = (now_ns // period + 1) * period
 
     def _must_wait_for_packet(self, t0: float, now_ns: int) -> bool:
@@ -348,7 +311,7 @@ class OdsNode(Node):
                 wrench_stale=bool(self._stale[i]),
                 wrench_stamp=self._wrench_stamp[i],
             )
-            self._pubs[sat_id].put(msg)  # type: ignore[attr-defined]
+            self._pubs[sat_id].put(msg)
 
     def status(self) -> tuple[str, str, dict[str, float | int | str | bool]]:
         """Run state, pause reason, scenario time and wrench-input counters."""

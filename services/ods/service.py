@@ -5,23 +5,36 @@ from __future__ import annotations
 import argparse
 
 from services.interfaces.keys import Keys
-from services.interfaces.scenario import load_scenario
 from services.ods.node import OdsNode
+from services.plan import SENSOR_BACKENDS, Overrides, load_plan
 from services.runtime.service import ServiceConfig, run_node_service
 from services.runtime.zenoh_bus import ZenohBus
+
+
+def sensor_backend_arg(text: str) -> tuple[str, str]:
+    """`--sensor-backend ID=KIND` → (id, kind)."""
+    ident, sep, kind = text.partition("=")
+    if not sep or not ident or kind not in SENSOR_BACKENDS:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected SENSOR_ID=KIND, KIND one of {', '.join(SENSOR_BACKENDS)}")
+    return ident, kind
 
 
 def _make(bus: ZenohBus, cfg: ServiceConfig, args: argparse.Namespace) -> OdsNode:
     if not cfg.scenario:
         raise ValueError("no scenario: pass --scenario NAME|PATH or set `scenario` in the config file")
-    scenario = load_scenario(cfg.scenario)
-    node = OdsNode(bus, Keys(cfg.key_prefix), scenario, cfg.scenario)
+    # the sensors' backends decide who applies the scripted pushes: the ODS must run the sensors' plan
+    overrides = Overrides(sensor_backend=dict(args.sensor_backend or ()))
+    plan = load_plan(cfg.scenario, cfg.lab, overrides)
+    node = OdsNode(bus, Keys(cfg.key_prefix), plan.ods, loader=lambda name: load_plan(name, cfg.lab, overrides).ods)
     node.autostart = bool(args.start)
     return node
 
 
 def _extra(p: argparse.ArgumentParser) -> None:
     p.add_argument("--start", action="store_true", help="start the scenario as soon as every peer it needs is alive")
+    p.add_argument("--sensor-backend", action="append", type=sensor_backend_arg, metavar="ID=KIND",
+                   help="a sensor runs another backend than the scenario's (as its `ftsensor --backend`, "
+                        "`--can-emulator` = can_emulator): the ODS then knows who feels the scripted pushes")
 
 
 def main(argv: list[str] | None = None) -> int:

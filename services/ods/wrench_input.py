@@ -1,17 +1,20 @@
-"""Wrench inputs of the ODS: measured contact wrenches (held, staleness-checked, scaled) and scripted pushes.
+"""Wrench inputs of the ODS: measured contact wrenches (held, staleness-checked, scaled) and contact packets.
 
 Pure (no I/O, no clock): every time is passed in [s] on the scenario clock. Wrenches act at each
-satellite's COM, in R axes (docs/conventions.md: `emu/sat/{sat}/wrench`).
+satellite's COM, in R axes (docs/conventions.md: `emu/sat/{sat}/wrench`). The ODS sums them with the scripted
+pushes (`services.core.push`) as force sources (`services.ods.forces`).
 """
 
 from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
+
+from services.core.push import Push, PushSchedule
+
+__all__ = ["REJECT_REASONS", "ContactPackets", "Push", "PushSchedule", "WrenchInput"]
 
 REJECT_REASONS = ("bad_index", "bad_shape", "faulty", "non_finite", "out_of_order")
 """Why `WrenchInput.submit` can refuse a wrench (keys of `WrenchInput.rejected`)."""
@@ -114,61 +117,6 @@ class WrenchInput:
         self._torque[:] = 0.0
         self._stamp[:] = -math.inf
         self._stale[:] = True
-
-
-@dataclass(frozen=True)
-class Push:
-    """A scripted external wrench at the COM, in R, from `t_s` for `duration_s` [s]: force [N], torque [N·m]."""
-
-    t_s: float
-    duration_s: float
-    force_n: np.ndarray  # (3,) [N], R axes
-    torque_nm: np.ndarray  # (3,) [N·m], R axes
-
-
-class PushSchedule:
-    """Scripted pushes per satellite; `mean_wrench` averages them over an integration interval.
-
-    Averaging over [t0, t1) makes every push deliver exactly its impulse F·duration (and angular impulse)
-    whatever the alignment of its start and end with the integration steps.
-    """
-
-    def __init__(self, pushes: Sequence[Sequence[Push]]) -> None:
-        """pushes[i]: the pushes of satellite i (any number, may overlap: they add)."""
-        rows = []
-        for sat, plist in enumerate(pushes):
-            for p in plist:
-                f = np.asarray(p.force_n, dtype=float)
-                t = np.asarray(p.torque_nm, dtype=float)
-                ok = math.isfinite(p.t_s) and math.isfinite(p.duration_s) and p.duration_s > 0.0
-                if not ok or f.shape != (3,) or t.shape != (3,) or not np.all(np.isfinite(np.r_[f, t])):
-                    raise ValueError(f"satellite {sat}: bad push {p!r} (need finite t_s, duration_s > 0, 3+3 finite)")
-                rows.append((sat, p.t_s, p.t_s + p.duration_s, f, t))
-        self.n_sats = len(pushes)
-        self._sat = np.array([r[0] for r in rows], dtype=np.intp)
-        self._start = np.array([r[1] for r in rows])
-        self._end = np.array([r[2] for r in rows])
-        self._wrench = np.array([np.r_[r[3], r[4]] for r in rows]).reshape(-1, 6)
-        self._first_start = float(self._start.min()) if rows else math.inf
-        self._last_end = float(self._end.max()) if rows else -math.inf
-
-    def mean_wrench(self, t0_s: float, t1_s: float) -> tuple[np.ndarray, np.ndarray]:
-        """Push wrench averaged over [t0_s, t1_s) [s], t1 > t0: (force (N, 3) [N], torque (N, 3) [N·m]), R."""
-        if not t1_s > t0_s:
-            raise ValueError(f"need t1_s > t0_s, got [{t0_s!r}, {t1_s!r})")
-        out = np.zeros((self.n_sats, 6))
-        if self._sat.size == 0 or t1_s <= self._first_start or t0_s >= self._last_end:
-            return out[:, :3], out[:, 3:]  # fast path: called every 1 ms step, pushes are rare
-        overlap = np.minimum(self._end, t1_s) - np.maximum(self._start, t0_s)
-        for p in np.flatnonzero(overlap > 0.0):
-            out[self._sat[p]] += self._wrench[p] * (overlap[p] / (t1_s - t0_s))
-        return out[:, :3], out[:, 3:]
-
-    def active(self, t_s: float) -> np.ndarray:
-        """(N,) bool: which satellites are being pushed at `t_s` [s]."""
-        on = np.zeros(self.n_sats, dtype=bool)
-        on[self._sat[(self._start <= t_s) & (t_s < self._end)]] = True
-        return on
 
 
 class ContactPackets:

@@ -13,7 +13,7 @@ import logging
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import msgspec
 import numpy as np
@@ -21,12 +21,14 @@ from mcap.records import Attachment, Channel, Message, Metadata, Schema
 
 from services.interfaces import codec
 from services.interfaces import messages as m
-from services.interfaces.scenario import Scenario
-from services.interfaces.tomlconfig import ConfigError, loads
+from services.interfaces.tomlconfig import ConfigError
 from services.recorder import metrics as mt
 from services.recorder.metrics import _origin, inputs_from_messages
 from services.recorder.recover import ScanReport, is_complete, iter_records
 from services.recorder.writer import RECORDING_METADATA, SCENARIO_ATTACHMENT, recording_parts
+
+if TYPE_CHECKING:
+    from services.plan import RunPlan
 
 log = logging.getLogger("orbitemu.recorder")
 
@@ -112,22 +114,27 @@ class Recording:
         """The channels carrying `typ`, by key."""
         return {k: c for k, c in self.channels.items() if c.typ is typ}
 
-    def scenario(self) -> Scenario | None:
-        """The attached scenario, parsed (None if none attached or it does not parse)."""
+    def plan(self) -> RunPlan | None:
+        """The run plan of the attached scenario and lab (the lab the scenario names if none is attached), or
+        None if no scenario is attached or it does not compile."""
+        from services.plan import plan_from_texts
+
+        lab_text = next((data.decode(errors="replace") for name, (_m, data) in self.attachments.items()
+                         if name.startswith("lab/")), None)
         for name, (_media, data) in self.attachments.items():
             if name.startswith(SCENARIO_ATTACHMENT):
                 try:
-                    return loads(data.decode(), Scenario, file=name)
-                except (ConfigError, UnicodeDecodeError, ValueError) as err:
-                    log.warning("attached scenario does not parse", extra={"error": str(err)})
+                    return plan_from_texts(data.decode(), lab_text, file=name)
+                except (ConfigError, UnicodeDecodeError, ValueError, KeyError, FileNotFoundError) as err:
+                    log.warning("attached scenario does not compile", extra={"error": str(err)})
         return None
 
     def metrics_inputs(self) -> mt.MetricsInputs:
         """Arrays for `services.recorder.metrics.compute_metrics`."""
-        sc = self.scenario()
+        plan = self.plan()
         items = ((c.key, msg, int(ln)) for c in self.channels.values() if c.typ in _METRIC_TYPES
                  for msg, ln in zip(c.messages, c.log_ns, strict=True))
-        expected = sc.contact.restitution if sc is not None and len(sc.satellite) > 1 else None
+        expected = plan.expected_restitution if plan is not None else None
         return inputs_from_messages(items, t0_ns=self.t0_ns, expected_restitution=expected)
 
 

@@ -6,10 +6,12 @@ live. Safety: replaying satellite states onto a bus with running controllers wou
 refuses when a controller's liveliness token is present (unless `--force`), and never republishes `estop`
 unless `--with-estop`. `--restamp` shifts every time stamp in the payloads to the replay's wall clock.
 
-Re-simulation (`--resimulate`): the recording's measured contact wrenches (`ContactWrench`, zero-order hold,
-scaled and staleness-checked as the ODS does) are fed back through the ODS engine (scenario from the
-recording's attachment or `--scenario`), and the new satellite trajectories are compared with the recorded
-ones at each recorded scenario time: max and RMS position and velocity deviation per satellite.
+Re-simulation (`--resimulate`): the recording's contact wrenches (`ContactWrench`) are fed back through the
+ODS engine with the ODS's own force sources (`services.ods.forces`: measured wrenches held and
+staleness-checked, emulated contact packets applied once over their intervals, the scripted pushes the plan
+gives the ODS), the run plan compiled from the recording's attachments (or `--scenario`); the new satellite
+trajectories are compared with the recorded ones at each recorded scenario time: max and RMS position and
+velocity deviation per satellite.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ import numpy as np
 
 from services.interfaces import messages as m
 from services.interfaces.keys import Keys
-from services.interfaces.scenario import Scenario, load_scenario
+from services.plan import RunPlan, load_plan
 from services.recorder.reading import Recording, RecordingTruncatedWarning, load_recording, raw_messages
 from services.runtime.bus import key_matches
 
@@ -165,25 +167,21 @@ class Deviation:
     vel_rms_mps: float
 
 
-def resimulate(rec: Recording, scenario: Scenario | None = None) -> dict[str, Deviation]:
-    """Feed the recorded contact wrenches through the ODS engine and compare with the recorded states."""
-    from services.core.orbit import mean_motion
+def resimulate(rec: Recording, plan: RunPlan | None = None) -> dict[str, Deviation]:
+    """Feed the recorded contact wrenches through the ODS engine and its force sources, compare with the recorded
+    states. `plan`: the run plan (default: compiled from the recording's scenario and lab attachments)."""
     from services.ods.engine import OdsEngine
-    from services.ods.node import satellite_specs
-    from services.ods.wrench_input import Push, PushSchedule, WrenchInput
+    from services.ods.forces import external_forces
 
-    sc = scenario or rec.scenario()
-    if sc is None:
+    rp = plan or rec.plan()
+    if rp is None:
         raise ValueError("the recording has no scenario attachment: pass --scenario")
-    ods = sc.ods
-    engine = OdsEngine(satellite_specs(sc), mean_motion(sc.orbit.altitude_m), ods.step_s)
+    ods = rp.ods
+    engine = OdsEngine(ods.specs, ods.omega_radps, ods.step_s)
     ids = list(engine.ids)
     n = len(ids)
-    sensors = {x.id: x for x in sc.sensor}
-    direct = [not (s.sensor and sensors[s.sensor].backend == "sim") for s in sc.satellite]
-    pushes = PushSchedule([[Push(p.t_s, p.duration_s, np.asarray(p.force_n), np.asarray(p.torque_nm)) for p in s.push]
-                           if d else [] for s, d in zip(sc.satellite, direct, strict=True)])
-    wi = WrenchInput(n, ods.wrench_timeout_s, ods.force_scale, ods.torque_scale)
+    forces = external_forces(ods)
+    applied_f, applied_t = np.zeros((n, 3)), np.zeros((n, 3))
     t0 = rec.t0_ns
     # recorded running states: scenario time ↔ wall stamp, and the values to compare with
     states = {k: c for k, c in rec.of_type(m.SatelliteState).items()}
@@ -205,14 +203,14 @@ def resimulate(rec: Recording, scenario: Scenario | None = None) -> dict[str, De
     period = 1.0 / ods.loop_hz
     ang = 2 * np.pi * np.mod(wall_arr, period) / period  # circular mean: robust to the wrap at 0 / period
     phase = float(np.mod(np.arctan2(np.sin(ang).mean(), np.cos(ang).mean()) / (2 * np.pi) * period, period))
-    # wrench samples in receive (log) order, as the ODS took them
-    wrenches: list[tuple[float, int, np.ndarray, np.ndarray, bool]] = []
+    # wrench samples (measured wrenches and contact packets) in receive (log) order, as the ODS took them
+    wrenches: list[tuple[float, int, np.ndarray, np.ndarray, bool, float | None, float]] = []
     for c in rec.of_type(m.ContactWrench).values():
         for x, ln in zip(c.messages, c.log_ns, strict=True):
             if x.sat_id in ids:
                 f, q = x.wrench.force, x.wrench.torque
                 wrenches.append(((int(ln) - t0) * 1e-9, ids.index(x.sat_id), np.array([f.x, f.y, f.z]),
-                                 np.array([q.x, q.y, q.z]), x.faulty))
+                                 np.array([q.x, q.y, q.z]), x.faulty, x.apply_from_s, x.apply_for_s))
     wrenches.sort(key=lambda w: w[0])
     k_w = 0
     samples = sorted((t, i, p, v) for i, sid in enumerate(ids) for (t, p, v) in rows[sid])
@@ -227,12 +225,12 @@ def resimulate(rec: Recording, scenario: Scenario | None = None) -> dict[str, De
             due = float(np.interp(t_sc + step_s, sc_arr, wall_arr))
             wall = phase + math.ceil((due - phase) / period - 1e-6) * period
             while k_w < len(wrenches) and wrenches[k_w][0] <= wall:
-                _, j, f, q, faulty = wrenches[k_w]
-                wi.submit(j, wrenches[k_w][0], f, q, faulty)
+                t_recv, j, f, q, faulty, apply_from, apply_for = wrenches[k_w]
+                forces.route(j, t_recv, f, q, faulty, apply_from, apply_for)
                 k_w += 1
-            force, torque = wi.current(wall)
-            pf, pt = pushes.mean_wrench(t_sc, t_sc + step_s)
-            engine.step(force + pf, torque + pt)
+            forces.sample(wall)
+            forces.step(t_sc, step_s, applied_f, applied_t)
+            engine.step(applied_f, applied_t)
         snap = engine.snapshot()
         dev_p[ids[i]].append(float(np.linalg.norm(snap.position[i] - p_rec)))
         dev_v[ids[i]].append(float(np.linalg.norm(snap.velocity[i] - v_rec)))
@@ -279,7 +277,7 @@ def main(argv: list[str] | None = None) -> int:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RecordingTruncatedWarning)
                 rec = load_recording(args.recording)
-            res = resimulate(rec, load_scenario(args.scenario) if args.scenario else None)
+            res = resimulate(rec, load_plan(args.scenario) if args.scenario else None)
         except (OSError, ValueError, KeyError) as err:
             print(f"orbitemu replay: {err}", file=sys.stderr)
             return 2

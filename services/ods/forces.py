@@ -1,0 +1,173 @@
+"""The ODS's external forces as a list of typed force sources, summed per integration step (paper eq. 1: the
+external force and torque on each satellite at its COM, R axes).
+
+A source adds its wrench averaged over one step [t0, t0 + step) into the (N, 3) force and torque arrays:
+
+* `HeldContactWrench`: the measured contact wrench of each sensor (`WrenchInput`: zero-order hold, stale after
+  the timeout, scaled), sampled once per ODS tick;
+* `ContactPacketSource`: emulated contact impulses, each applied exactly once over the scenario-time interval it
+  was computed for (`ContactPackets`);
+* `ScriptedPushes`: the scenario's pushes that no sensor feels (`services.core.push.PushSchedule`).
+
+`ExternalForces` routes each received `ContactWrench` to the held wrench or to the packets and sums the sources
+in a fixed order. `OdsNode` and `replay --resimulate` both build it with `external_forces(plan)`, so a new source
+(thrusters, a docking latch) is one class added here and in that list.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Literal
+
+import numpy as np
+
+from services.core.push import Push, PushSchedule
+from services.ods.wrench_input import ContactPackets, WrenchInput
+
+if TYPE_CHECKING:
+    from services.plan import OdsPlan
+
+Routed = Literal["held", "packet", "faulty_packet"]
+
+
+class ForceSource(ABC):
+    """One kind of external force on the satellites."""
+
+    name: str = "source"
+
+    def sample(self, now_s: float) -> None:  # noqa: B027 - optional hook
+        """Called once per ODS tick, before its steps, with the bus-clock time [s]."""
+
+    @abstractmethod
+    def add(self, t0_s: float, step_s: float, force: np.ndarray, torque: np.ndarray) -> bool:
+        """Add this source's wrench averaged over [t0_s, t0_s + step_s) (scenario time) into `force`, `torque`
+        ((N, 3), R axes, at the COMs). True if it contributed a non-zero wrench (the ODS then publishes every
+        tick)."""
+
+    def reset(self) -> None:  # noqa: B027 - optional hook
+        """Forget the state (scenario reset)."""
+
+
+class HeldContactWrench(ForceSource):
+    """Measured contact wrenches: zero-order hold with staleness (`WrenchInput`), the same for every step of a
+    tick."""
+
+    name = "held_contact_wrench"
+
+    def __init__(self, wrenches: WrenchInput) -> None:
+        self.input = wrenches
+        n = wrenches.n_sats
+        self.force, self.torque = np.zeros((n, 3)), np.zeros((n, 3))
+
+    def sample(self, now_s: float) -> None:
+        """Take the held wrenches at `now_s` (stale ones count as zero)."""
+        self.force, self.torque = self.input.current(now_s)
+
+    def active(self) -> bool:
+        """True if the held wrench is non-zero."""
+        return bool(np.count_nonzero(self.force) or np.count_nonzero(self.torque))  # = .any(), faster
+
+    def add(self, t0_s: float, step_s: float, force: np.ndarray, torque: np.ndarray) -> bool:
+        """Add the held wrench."""
+        np.add(force, self.force, out=force)
+        np.add(torque, self.torque, out=torque)
+        return False  # its activity is judged once per tick (`active`)
+
+    def reset(self) -> None:
+        """Forget the held wrenches."""
+        self.input.clear()
+        self.force[:] = 0.0
+        self.torque[:] = 0.0
+
+
+class ContactPacketSource(ForceSource):
+    """Emulated contact impulses, each applied once over its interval (`ContactPackets`)."""
+
+    name = "contact_packets"
+
+    def __init__(self, packets: ContactPackets, n_sats: int) -> None:
+        self.packets, self.n_sats = packets, n_sats
+
+    def add(self, t0_s: float, step_s: float, force: np.ndarray, torque: np.ndarray) -> bool:
+        """Add the packets due over this step (consumed)."""
+        if not self.packets.pending():  # emulated contact impulses due now
+            return False
+        took = False
+        for i in range(self.n_sats):
+            pk = self.packets.take(i, t0_s, step_s)
+            if pk is not None:
+                force[i] += pk[0]
+                torque[i] += pk[1]
+                took = True
+        return took
+
+    def reset(self) -> None:
+        """Forget every packet."""
+        self.packets.clear()
+
+
+class ScriptedPushes(ForceSource):
+    """The scripted pushes the ODS applies itself (those no sensor feels), averaged over each step."""
+
+    name = "scripted_pushes"
+
+    def __init__(self, pushes: Sequence[Sequence[Push]]) -> None:
+        self.schedule = PushSchedule(pushes)
+
+    def add(self, t0_s: float, step_s: float, force: np.ndarray, torque: np.ndarray) -> bool:
+        """Add the pushes' mean wrench over this step."""
+        pf, pt = self.schedule.mean_wrench(t0_s, t0_s + step_s)
+        np.add(force, pf, out=force)
+        np.add(torque, pt, out=torque)
+        return bool(np.count_nonzero(pf))
+
+
+class ExternalForces:
+    """The force sources of a run, summed in a fixed order (held wrench, scripted pushes, contact packets)."""
+
+    def __init__(self, sources: Sequence[ForceSource], held: HeldContactWrench, packets: ContactPacketSource) -> None:
+        self.sources = list(sources)
+        self.held, self.packets = held, packets
+
+    def route(self, index: int, recv_s: float, force: np.ndarray, torque: np.ndarray, faulty: bool,
+              apply_from_s: float | None, apply_for_s: float) -> Routed:
+        """Give a received contact wrench of satellite `index` to the source it belongs to: a measured wrench
+        (no `apply_from_s`) to the held wrench, an emulated contact impulse to the packets (exactly once, for its
+        interval; a faulty one is dropped). Returns where it went."""
+        if apply_from_s is None:  # a measured wrench: zero-order hold with staleness
+            self.held.input.submit(index, recv_s, force, torque, faulty)
+            return "held"
+        if not faulty:
+            self.packets.packets.add(index, apply_from_s, apply_for_s, force, torque)
+            return "packet"
+        return "faulty_packet"
+
+    def sample(self, now_s: float) -> None:
+        """Start of an ODS tick at bus-clock time `now_s` [s]."""
+        for s in self.sources:
+            s.sample(now_s)
+
+    def step(self, t0_s: float, step_s: float, force: np.ndarray, torque: np.ndarray) -> bool:
+        """The total external wrench over [t0_s, t0_s + step_s) into `force`, `torque` (overwritten). True if a
+        source other than the held wrench contributed (a push or a packet)."""
+        force.fill(0.0)
+        torque.fill(0.0)
+        active = False
+        for s in self.sources:
+            if s.add(t0_s, step_s, force, torque):
+                active = True
+        return active
+
+    def reset(self) -> None:
+        """Scenario reset: every source forgets its state."""
+        for s in self.sources:
+            s.reset()
+
+
+def external_forces(plan: OdsPlan) -> ExternalForces:
+    """The force sources of an ODS plan: held contact wrench, scripted pushes the ODS applies, contact packets."""
+    n = len(plan.satellites)
+    held = HeldContactWrench(WrenchInput(n, plan.wrench_timeout_s, plan.force_scale, plan.torque_scale))
+    packets = ContactPacketSource(ContactPackets(n, plan.force_scale, plan.torque_scale), n)
+    return ExternalForces([held, ScriptedPushes(plan.direct_pushes), packets], held, packets)

@@ -1,0 +1,555 @@
+"""The run plan: the one place that turns a scenario + a lab calibration (+ how it is run) into what each block needs.
+
+`compile_plan(scenario, lab, overrides)` returns a frozen `RunPlan` with one plan per block — the ODS, each
+controller, each sensor, the recorder, the dashboard — built from the cores' own parameter types
+(`SatelliteSpec`, `IKGains`, `VfdmParams`, `ControllerParams`, `ContactParams`, `SimSensorParams`,
+`ProcessorConfig`). Every decision that spans blocks is taken here, once:
+
+* which backend each robot and each sensor uses (`Overrides`: `simulate` makes every one simulated; a service's
+  `--backend` / `--can-emulator`);
+* who applies each scripted push: a sensor that *feels* pushes (the simulated one, or the CAN device emulator fed
+  by the simulated physics) measures it and the ODS takes it from the measured wrench; otherwise (no sensor, or
+  real CAN hardware) the ODS applies it itself. Never both (that was a double count);
+* where each contact comes from (`pose_source`: the sensors' contact from the ODS states, or from the robots'
+  actual TCP poses);
+* the loop phases of the node families on the shared time grid, and every default (the scenario struct
+  carries only what the user wrote; an absent value takes the default of the core that uses it).
+
+Nodes take `(bus, keys, plan.<block>)`; the service adapters, `Simulation`, `Supervisor`, `replay --resimulate`
+and the dashboard's Load all go through `compile_plan` (or `load_plan`, which reads the files first).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import msgspec
+import numpy as np
+import pinocchio as pin
+
+from services.controller.core import ControllerParams
+from services.core.attitude import box_inertia
+from services.core.contact import ContactParams
+from services.core.ik import IKGains
+from services.core.ik_baselines import BaselineParams
+from services.core.orbit import mean_motion
+from services.core.push import Push
+from services.core.vfdm import VfdmParams, VirtualModelParams
+from services.core.wrench import ProcessorConfig
+from services.ftsensor.sim_backend import SimSensorParams
+from services.interfaces.lab import Lab, LabSensor, UrRtde, load_lab, resolve_lab_path
+from services.interfaces.scenario import Scenario, load_scenario, resolve_scenario_path
+from services.ods.engine import SatelliteSpec
+
+RobotBackendKind = Literal["sim", "ur_rtde"]
+SensorBackendKind = Literal["sim", "can", "can_emulator"]
+SolverName = Literal["vfdm", "pinv", "dls", "transpose"]
+PushApplier = Literal["ods", "sensor", "none"]
+
+ROBOT_BACKENDS: tuple[str, ...] = ("sim", "ur_rtde")
+SENSOR_BACKENDS: tuple[str, ...] = ("sim", "can", "can_emulator")
+#: Sensor backends that feel the simulated world (contact between the mockups, scripted pushes).
+FEELING_BACKENDS: tuple[str, ...] = ("sim", "can_emulator")
+
+#: Phases of the node families on the shared time grid [s]: sensor, then ODS, then controller within each
+#: 2 ms period, so each hop of a period's chain finds its input of the same period (live and in `simulate`).
+PHASE_SENSOR_S = 0.0
+PHASE_ODS_S = 0.0008
+PHASE_CONTROLLER_S = 0.0016
+
+
+@dataclass(frozen=True)
+class Overrides:
+    """How the scenario is run, beyond what its files say.
+
+    Attributes:
+        simulate: in-process simulation: every robot and sensor is simulated (a `can` sensor becomes `sim`).
+        robot_backend: robot id → backend ("sim" | "ur_rtde"), instead of the scenario's.
+        sensor_backend: sensor id → backend ("sim" | "can" | "can_emulator"), instead of the scenario's.
+        seed: seed of the simulated sensors' noise.
+    """
+
+    simulate: bool = False
+    robot_backend: Mapping[str, str] = field(default_factory=dict)
+    sensor_backend: Mapping[str, str] = field(default_factory=dict)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for rid, kind in self.robot_backend.items():
+            if kind not in ROBOT_BACKENDS:
+                raise ValueError(f"robot {rid}: unknown backend {kind!r} (allowed: {', '.join(ROBOT_BACKENDS)})")
+        for sid, kind in self.sensor_backend.items():
+            if kind not in SENSOR_BACKENDS:
+                raise ValueError(f"sensor {sid}: unknown backend {kind!r} (allowed: {', '.join(SENSOR_BACKENDS)})")
+
+
+@dataclass(frozen=True)
+class ScenarioVersion:
+    """Which scenario a block runs: its name and a hash of its content (what every service reports)."""
+
+    name: str
+    content_hash: str
+
+    def label(self) -> str:
+        """`name@hash` as shown on the dashboard."""
+        return f"{self.name}@{self.content_hash}"
+
+
+@dataclass(frozen=True)
+class SatellitePlan:
+    """One satellite as the blocks see it: engine spec, box, the robot and sensor emulating it, its pushes."""
+
+    spec: SatelliteSpec
+    size_m: tuple[float, float, float]
+    robot: str
+    sensor: str
+    pushes: tuple[Push, ...]
+    #: who applies the scripted pushes: "sensor" (felt and measured), "ods" (added by the ODS), "none"
+    push_applier: PushApplier
+
+    @property
+    def id(self) -> str:
+        """The satellite id."""
+        return self.spec.id
+
+
+@dataclass(frozen=True)
+class OdsPlan:
+    """Everything the ODS needs (paper §2, eqs. 1–7)."""
+
+    scenario: ScenarioVersion
+    satellites: tuple[SatellitePlan, ...]
+    omega_radps: float
+    step_s: float
+    loop_hz: float
+    publish_hz: float
+    force_scale: float
+    torque_scale: float
+    wrench_timeout_s: float
+    pause_on_peer_loss: bool
+    phase_s: float
+    #: (service, id) of every peer whose liveliness gates the start
+    peers: tuple[tuple[str, str], ...]
+
+    @property
+    def specs(self) -> list[SatelliteSpec]:
+        """The engine's satellite specs, in scenario order."""
+        return [s.spec for s in self.satellites]
+
+    @property
+    def direct_pushes(self) -> list[list[Push]]:
+        """Per satellite, the pushes the ODS applies itself (those no sensor feels)."""
+        return [list(s.pushes) if s.push_applier == "ods" else [] for s in self.satellites]
+
+    @property
+    def measured(self) -> list[str]:
+        """Satellites whose contact wrench comes from a sensor (`emu/sat/{sat}/wrench`)."""
+        return [s.id for s in self.satellites if s.sensor]
+
+
+@dataclass(frozen=True)
+class SolverPlan:
+    """The IK solver of a controller: its name, gains (eq. 13, Table 1) and VFDM parameters."""
+
+    name: SolverName
+    gains: IKGains
+    vfdm: VfdmParams
+    #: the classical solvers on a robot: with the VFDM's set-point limiter (never raw set-points)
+    baseline: BaselineParams = field(default_factory=lambda: BaselineParams(limit_setpoints=True))
+
+
+@dataclass(frozen=True)
+class ControllerPlan:
+    """Everything one robot's controller needs (paper §3, Fig. 3)."""
+
+    scenario: ScenarioVersion
+    robot_id: str
+    sat_id: str
+    backend: RobotBackendKind
+    ur_rtde: UrRtde
+    rate_hz: float
+    phase_s: float
+    base_T_R: pin.SE3
+    flange_T_com: pin.SE3
+    q_seed_rad: tuple[float, ...]
+    #: place a simulated robot at its satellite's initial pose (never a real one: it is driven there)
+    start_at_target: bool
+    initial_position_m: tuple[float, float, float]
+    initial_orientation_xyzw: tuple[float, float, float, float]
+    solver: SolverPlan
+    control: ControllerParams
+
+
+@dataclass(frozen=True)
+class ContactPlan:
+    """Where a sensor's contact comes from: "ods" (the contact from both satellites' ODS states), "actual"
+    (its SimSensor's own contact at the robots' actual TCP poses), with the partner mockups."""
+
+    pose_source: Literal["actual", "ods"]
+    params: ContactParams
+    #: the other satellites with a robot: (sat id, box size, robot id, lab_T_base of that robot)
+    others: tuple[tuple[str, tuple[float, float, float], str, pin.SE3], ...]
+    #: the ODS tick [s]: a state-driven contact force acts in the ODS one tick later, for one tick
+    ods_tick_s: float
+
+
+@dataclass(frozen=True)
+class SensorPlan:
+    """Everything one F/T sensor needs."""
+
+    scenario: ScenarioVersion
+    sensor_id: str
+    sat_id: str
+    robot_id: str
+    size_m: tuple[float, float, float]
+    backend: SensorBackendKind
+    can: LabSensor | None
+    rate_hz: float
+    phase_s: float
+    lab_T_R: pin.SE3
+    lab_T_base: pin.SE3
+    sensor_T_com: pin.SE3
+    gravity_lab: tuple[float, float, float]
+    sim: SimSensorParams
+    rng_seed: int
+    processing: ProcessorConfig
+    deadband_force_n: float
+    deadband_torque_nm: float
+    #: the scripted pushes this sensor feels (empty unless it feels them: see `SatellitePlan.push_applier`)
+    pushes: tuple[Push, ...]
+    contact: ContactPlan
+
+
+@dataclass(frozen=True)
+class RecorderPlan:
+    """What the recorder attaches: the scenario and lab files as run."""
+
+    scenario: ScenarioVersion
+    scenario_path: Path | None
+    lab_path: Path | None
+
+
+@dataclass(frozen=True)
+class DashboardSatellite:
+    """A satellite as the dashboard draws it."""
+
+    sat_id: str
+    size_m: tuple[float, float, float]
+    robot: str
+    sensor: str
+    initial_position_m: tuple[float, float, float]
+    initial_orientation_xyzw: tuple[float, float, float, float]
+
+
+@dataclass(frozen=True)
+class DashboardRobot:
+    """A robot as the dashboard draws and tunes it."""
+
+    robot_id: str
+    lab_T_base: pin.SE3
+    flange_T_com: pin.SE3
+    q_seed_rad: tuple[float, ...]
+    gains: IKGains
+
+
+@dataclass(frozen=True)
+class DashboardPlan:
+    """What the dashboard shows for a scenario."""
+
+    scenario: ScenarioVersion
+    lab_T_R: pin.SE3
+    satellites: tuple[DashboardSatellite, ...]
+    robots: tuple[DashboardRobot, ...]
+    sensors: tuple[str, ...]
+
+    def expected_services(self, with_recorder: bool = True) -> list[tuple[str, str]]:
+        """The (service, id) pairs this scenario runs (liveliness names of `orbitemu up`), dashboard included."""
+        out = [("ods", "ods")]
+        out += [("controller", r.robot_id) for r in self.robots]
+        out += [("ftsensor", s) for s in self.sensors]
+        if with_recorder:
+            out.append(("recorder", "recorder"))
+        out.append(("dashboard", "dashboard"))
+        return out
+
+
+@dataclass(frozen=True)
+class RunPlan:
+    """The whole run: one plan per block, plus what the entry points need."""
+
+    scenario: ScenarioVersion
+    #: the scenario's `[scenario] name` (its version's name is how it was called: a name or a path)
+    title: str
+    description: str
+    duration_s: float
+    #: the lab as the entry point named it ("" = the one the scenario names): reloads use the same
+    lab_name: str
+    #: the restitution the collision metrics compare with (None: fewer than two satellites)
+    expected_restitution: float | None
+    ods: OdsPlan
+    controllers: Mapping[str, ControllerPlan]
+    sensors: Mapping[str, SensorPlan]
+    recorder: RecorderPlan
+    dashboard: DashboardPlan
+    overrides: Overrides
+
+    def controller(self, robot_id: str) -> ControllerPlan:
+        """A controller's plan (KeyError naming the robots that carry a satellite)."""
+        try:
+            return self.controllers[robot_id]
+        except KeyError:
+            raise KeyError(f"unknown robot {robot_id!r} (robots carrying a satellite: "
+                           f"{sorted(self.controllers)})") from None
+
+    def sensor(self, sensor_id: str) -> SensorPlan:
+        """A sensor's plan (KeyError naming the sensors that measure a satellite)."""
+        try:
+            return self.sensors[sensor_id]
+        except KeyError:
+            raise KeyError(f"unknown sensor {sensor_id!r} (sensors measuring a satellite: "
+                           f"{sorted(self.sensors)})") from None
+
+    def children(self) -> list[tuple[str, str]]:
+        """(service, id) of the per-block processes of this run: the ODS, then per satellite its controller and
+        sensor (the order `orbitemu up` starts them in)."""
+        out = [("ods", "ods")]
+        for s in self.ods.satellites:
+            if s.robot:
+                out.append(("controller", s.robot))
+            if s.sensor:
+                out.append(("ftsensor", s.sensor))
+        return out
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Compilation
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def scenario_version(scenario: Scenario, name: str = "") -> ScenarioVersion:
+    """Name and content hash (first 12 hex digits of SHA-256 over the canonical JSON of what the file says)."""
+    digest = hashlib.sha256(msgspec.json.encode(scenario, order="deterministic")).hexdigest()[:12]
+    return ScenarioVersion(name or scenario.scenario.name, digest)
+
+
+def _stable_hash(text: str) -> int:
+    """A process-independent small hash (Python's hash() is salted per process)."""
+    h = 0
+    for ch in text.encode():
+        h = (h * 131 + ch) % 1_000_000_007
+    return h
+
+
+def _robot_backend(scenario: Scenario, robot_id: str, ov: Overrides) -> RobotBackendKind:
+    if ov.simulate:
+        return "sim"
+    kind = ov.robot_backend.get(robot_id) or scenario.robot_by_id(robot_id).backend
+    return kind  # type: ignore[return-value]  # validated by Overrides / the scenario schema
+
+
+def _sensor_backend(scenario: Scenario, sensor_id: str, ov: Overrides) -> SensorBackendKind:
+    if ov.simulate:
+        return "sim"
+    kind = ov.sensor_backend.get(sensor_id) or scenario.sensor_by_id(sensor_id).backend
+    return kind  # type: ignore[return-value]  # validated by Overrides / the scenario schema
+
+
+def _or(value: object, default: object) -> object:
+    return default if value is None else value
+
+
+def _contact_params(scenario: Scenario) -> ContactParams:
+    c, d = scenario.contact, ContactParams()
+    return ContactParams(
+        stiffness=float(_or(c.stiffness_npm, d.stiffness)),  # type: ignore[arg-type]
+        exponent=float(_or(c.exponent, d.exponent)),  # type: ignore[arg-type]
+        restitution=float(_or(c.restitution, d.restitution)),  # type: ignore[arg-type]
+        max_substep_s=float(_or(c.max_substep_s, d.max_substep_s)),  # type: ignore[arg-type]
+    )
+
+
+def _solver_plan(scenario: Scenario, robot_id: str) -> SolverPlan:
+    r = scenario.robot_by_id(robot_id)
+    g, vm = r.gains, r.virtual_model
+    dg, dv, dvm = IKGains(), VfdmParams(), VirtualModelParams()
+    gains = IKGains(
+        p_translation=_or(g.p_trans, dg.p_translation),  # type: ignore[arg-type]
+        p_rotation=_or(g.p_rot, dg.p_rotation),  # type: ignore[arg-type]
+        d_translation=_or(g.d_trans, dg.d_translation),  # type: ignore[arg-type]
+        d_rotation=_or(g.d_rot, dg.d_rotation),  # type: ignore[arg-type]
+        error_scale=_or(g.error_scale, dg.error_scale),  # type: ignore[arg-type]
+        iterations=_or(g.iterations, dg.iterations),  # type: ignore[arg-type]
+    )
+    vfdm = VfdmParams(
+        variant=_or(g.variant, dv.variant),  # type: ignore[arg-type]
+        internal_dt_s=g.internal_dt_s,
+        velocity_damping=_or(g.velocity_damping, dv.velocity_damping),  # type: ignore[arg-type]
+        end_effector_frame=(g.control_frame == "tcp"),
+        virtual=VirtualModelParams(
+            end_effector_mass_kg=_or(vm.end_effector_mass_kg, dvm.end_effector_mass_kg),  # type: ignore[arg-type]
+            end_effector_inertia_kgm2=_or(vm.end_effector_inertia_kgm2,  # type: ignore[arg-type]
+                                          dvm.end_effector_inertia_kgm2),
+            link_mass_kg=_or(vm.link_mass_kg, dvm.link_mass_kg),  # type: ignore[arg-type]
+            link_inertia_ratio=_or(vm.link_inertia_scale, dvm.link_inertia_ratio),  # type: ignore[arg-type]
+        ),
+    )
+    return SolverPlan(r.solver, gains, vfdm)
+
+
+def _control_params(scenario: Scenario, robot_id: str) -> ControllerParams:
+    r = scenario.robot_by_id(robot_id)
+    sf, d = r.safety, ControllerParams()
+    lo = tuple(_or(sf.workspace_min_m, d.workspace_min_m))  # type: ignore[call-overload]
+    hi = tuple(_or(sf.workspace_max_m, d.workspace_max_m))  # type: ignore[call-overload]
+    if any(a >= b for a, b in zip(lo, hi, strict=True)):
+        raise ValueError(f"robot {robot_id}: safety.workspace_max_m {hi} must exceed workspace_min_m {lo} in every "
+                         "component (one of them is the controller's default)")
+    return ControllerParams(
+        cycle_s=1.0 / r.rate_hz,
+        stale_timeout_s=float(_or(sf.stale_timeout_s, d.stale_timeout_s)),  # type: ignore[arg-type]
+        workspace_min_m=lo,  # type: ignore[arg-type]
+        workspace_max_m=hi,  # type: ignore[arg-type]
+        feedforward_s=float(_or(sf.feedforward_s, d.feedforward_s)),  # type: ignore[arg-type]
+    )
+
+
+def _satellite_plans(scenario: Scenario, ov: Overrides) -> tuple[SatellitePlan, ...]:
+    out = []
+    for s in scenario.satellite:
+        inertia = np.asarray(s.inertia_kgm2, float) if s.inertia_kgm2 else box_inertia(s.mass_kg, s.size_m)
+        spec = SatelliteSpec(
+            id=s.id, mass_kg=s.mass_kg, inertia_kgm2=np.asarray(inertia, float),
+            position_m=np.asarray(s.position_m, float), velocity_mps=np.asarray(s.velocity_mps, float),
+            orientation_xyzw=np.asarray(s.orientation_xyzw, float),
+            angular_velocity_radps=np.asarray(s.angular_velocity_radps, float),
+        )
+        applier: PushApplier = "none"
+        if s.push:
+            felt = bool(s.sensor) and _sensor_backend(scenario, s.sensor, ov) in FEELING_BACKENDS
+            applier = "sensor" if felt else "ods"
+        out.append(SatellitePlan(spec, tuple(s.size_m), s.robot, s.sensor, tuple(s.push), applier))
+    return tuple(out)
+
+
+def compile_plan(scenario: Scenario, lab: Lab, overrides: Overrides | None = None, name: str = "",
+                 scenario_path: Path | None = None, lab_path: Path | None = None, lab_name: str = "") -> RunPlan:
+    """The run plan of `scenario` in `lab`, run as `overrides` say (default: as the files say, live).
+
+    `name`: how the scenario is called (a name under scenarios/ or a path; default its `[scenario] name`).
+    Raises KeyError/ValueError naming what is inconsistent (e.g. a robot missing from the lab file)."""
+    ov = overrides or Overrides()
+    version = scenario_version(scenario, name)
+    ods = scenario.ods
+    sats = _satellite_plans(scenario, ov)
+    ods_plan = OdsPlan(
+        scenario=version, satellites=sats, omega_radps=mean_motion(scenario.orbit.altitude_m), step_s=ods.step_s,
+        loop_hz=ods.loop_hz, publish_hz=ods.publish_hz, force_scale=ods.force_scale, torque_scale=ods.torque_scale,
+        wrench_timeout_s=ods.wrench_timeout_s, pause_on_peer_loss=ods.pause_on_peer_loss, phase_s=PHASE_ODS_S,
+        peers=tuple([("controller", s.robot) for s in sats if s.robot] + [("ftsensor", s.sensor) for s in sats
+                                                                          if s.sensor]),
+    )
+    contact = _contact_params(scenario)
+    gravity = (0.0, 0.0, -lab.lab.gravity_mps2)
+    controllers: dict[str, ControllerPlan] = {}
+    sensors: dict[str, SensorPlan] = {}
+    for sat, s in zip(sats, scenario.satellite, strict=True):
+        if sat.robot:
+            r = scenario.robot_by_id(sat.robot)
+            lab_robot = lab.robot_by_id(sat.robot)
+            backend = _robot_backend(scenario, sat.robot, ov)
+            controllers[sat.robot] = ControllerPlan(
+                scenario=version, robot_id=sat.robot, sat_id=sat.id, backend=backend, ur_rtde=lab_robot.ur_rtde,
+                rate_hz=r.rate_hz, phase_s=PHASE_CONTROLLER_S, base_T_R=lab.base_T_R(sat.robot),
+                flange_T_com=lab.flange_T_com(sat.robot),
+                q_seed_rad=tuple(r.q_seed_rad or lab_robot.q_seed_rad),
+                # a real robot is never teleported: it starts where it is and the controller takes it there
+                start_at_target=r.start_at_target and backend == "sim",
+                initial_position_m=tuple(s.position_m), initial_orientation_xyzw=tuple(s.orientation_xyzw),
+                solver=_solver_plan(scenario, sat.robot), control=_control_params(scenario, sat.robot),
+            )
+        if sat.sensor:
+            cfg = scenario.sensor_by_id(sat.sensor)
+            lab_robot = lab.robot_by_id(sat.robot)
+            backend_s = _sensor_backend(scenario, sat.sensor, ov)
+            sim, pr, dp = cfg.sim, cfg.processing, ProcessorConfig()
+            sensor_T_com = lab_robot.sensor_T_com.se3()
+            others = tuple((o.id, o.size_m, o.robot, lab.lab_T_base(o.robot))
+                           for o in sats if o.id != sat.id and o.robot)
+            sensors[sat.sensor] = SensorPlan(
+                scenario=version, sensor_id=sat.sensor, sat_id=sat.id, robot_id=sat.robot, size_m=sat.size_m,
+                backend=backend_s, can=lab.sensor_by_id(sat.sensor) if backend_s != "sim" else None,
+                rate_hz=cfg.rate_hz, phase_s=PHASE_SENSOR_S, lab_T_R=lab.lab_T_R(),
+                lab_T_base=lab.lab_T_base(sat.robot), sensor_T_com=sensor_T_com, gravity_lab=gravity,
+                sim=SimSensorParams(
+                    box_size_m=np.asarray(sat.size_m, float),
+                    mass_kg=lab_robot.payload_mass_kg if sim.gravity else 0.0,
+                    gravity_lab=np.array(gravity),
+                    contact=contact,
+                    force_bias_n=np.asarray(sim.bias_force_n, float),
+                    torque_bias_nm=np.asarray(sim.bias_torque_nm, float),
+                    force_noise_std_n=sim.noise_force_n,
+                    torque_noise_std_nm=sim.noise_torque_nm,
+                ),
+                rng_seed=int(sim.seed) * 1_000_003 + ov.seed + _stable_hash(sat.sensor),
+                processing=ProcessorConfig(
+                    sensor_T_com=sensor_T_com,
+                    payload_mass_kg=lab_robot.payload_mass_kg,
+                    payload_com_sensor_m=np.asarray(lab_robot.payload_com_m, float),
+                    gravity_lab=np.array(gravity),
+                    cutoff_hz=pr.lowpass_hz or None,
+                    force_limit_n=pr.overload_force_n,
+                    torque_limit_nm=pr.overload_torque_nm,
+                    tare_samples=int(_or(pr.tare_samples, dp.tare_samples)),  # type: ignore[call-overload]
+                ),
+                deadband_force_n=pr.deadband_force_n, deadband_torque_nm=pr.deadband_torque_nm,
+                pushes=sat.pushes if sat.push_applier == "sensor" else (),
+                contact=ContactPlan(scenario.contact.pose_source, contact, others, 1.0 / ods.loop_hz),
+            )
+    dash = DashboardPlan(
+        scenario=version, lab_T_R=lab.lab_T_R(),
+        satellites=tuple(DashboardSatellite(s.id, tuple(s.size_m), s.robot, s.sensor, tuple(s.position_m),
+                                            tuple(s.orientation_xyzw)) for s in scenario.satellite),
+        robots=tuple(DashboardRobot(r.id, lab.lab_T_base(r.id), lab.flange_T_com(r.id),
+                                    tuple(lab.robot_by_id(r.id).q_seed_rad), _solver_plan(scenario, r.id).gains)
+                     for r in scenario.robot),
+        sensors=tuple(x.id for x in scenario.sensor),
+    )
+    restitution = contact.restitution if len(scenario.satellite) > 1 else None
+    return RunPlan(
+        scenario=version, title=scenario.scenario.name, description=scenario.scenario.description,
+        duration_s=scenario.scenario.duration_s, lab_name=lab_name, expected_restitution=restitution, ods=ods_plan,
+        controllers=controllers, sensors=sensors, recorder=RecorderPlan(version, scenario_path, lab_path),
+        dashboard=dash, overrides=ov,
+    )
+
+
+def load_plan(scenario: str | Path, lab: str | Path = "", overrides: Overrides | None = None) -> RunPlan:
+    """Read a scenario (name under scenarios/ or path) and its lab (default: the one the scenario names), and
+    compile them. ConfigError/FileNotFoundError/KeyError/ValueError say what is wrong."""
+    sc_path = resolve_scenario_path(str(scenario))
+    sc = load_scenario(sc_path)
+    lab_path = resolve_lab_path(str(lab or sc.lab))
+    return compile_plan(sc, load_lab(lab_path), overrides, name=str(scenario), scenario_path=sc_path,
+                        lab_path=lab_path, lab_name=str(lab))
+
+
+def plan_from_texts(scenario_toml: str, lab_toml: str | None, file: str = "<attachment>",
+                    lab: str | Path = "") -> RunPlan:
+    """Compile a plan from a scenario's TOML text (a recording's attachment) and a lab's TOML text (None: read
+    the lab file the scenario names, or `lab`)."""
+    from services.interfaces.lab import Lab as LabType
+    from services.interfaces.tomlconfig import loads
+
+    sc = loads(scenario_toml, Scenario, file=file)
+    lab_obj = loads(lab_toml, LabType, file=f"{file} (lab)") if lab_toml is not None else load_lab(lab or sc.lab)
+    return compile_plan(sc, lab_obj, name=sc.scenario.name)
+
+
+def with_overrides(plan: RunPlan, **changes: object) -> Overrides:
+    """`plan.overrides` with some fields changed (for entry points that add to what they were given)."""
+    return dataclasses.replace(plan.overrides, **changes)  # type: ignore[arg-type]
