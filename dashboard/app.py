@@ -42,9 +42,8 @@ from dashboard import mapping as mp
 from dashboard.estop import EStopLatch
 from services.core.frames import se3
 from services.interfaces import codec
-from services.interfaces.convert import vec
+from services.interfaces.convert import gains_msg, vec
 from services.interfaces.keys import Keys
-from services.interfaces.lab import Lab, load_lab
 from services.interfaces.messages import (
     ContactWrench,
     EStop,
@@ -53,6 +52,8 @@ from services.interfaces.messages import (
     GainsRequest,
     OdsControlReply,
     OdsControlRequest,
+    PlanReply,
+    PlanRequest,
     RawWrench,
     RobotState,
     SatelliteState,
@@ -61,8 +62,10 @@ from services.interfaces.messages import (
     ServiceStatus,
     Time,
 )
-from services.interfaces.scenario import SCENARIO_DIR, Scenario, list_scenarios, load_scenario
+from services.interfaces.scenario import SCENARIO_DIR, list_scenarios
 from services.interfaces.tomlconfig import ConfigError
+from services.plan import DashboardPlan, load_plan
+from services.reload import PLAN_SERVICES, load_everywhere
 from services.runtime.service import (
     base_parser,
     install_stop_signals,
@@ -77,6 +80,8 @@ log = logging.getLogger("orbitemu.dashboard")
 SERVICE, IDENT = "dashboard", "dashboard"
 #: Period of the health panel, status message and e-stop re-publication [s].
 HOUSEKEEPING_PERIOD_S = 0.5
+#: Period of asking every service which scenario version it runs [s].
+VERSIONS_PERIOD_S = 2.0
 #: A contact wrench older than this is not drawn [s].
 WRENCH_DISPLAY_TIMEOUT_S = 0.5
 #: Trail length (segments per satellite) and minimum spacing [m].
@@ -166,7 +171,7 @@ class Sampler:
 class SceneView:
     """The scene handles of one scenario: built once, then only poses change (`update`)."""
 
-    def __init__(self, server: viser.ViserServer, layout: mp.SceneLayout, scenario: Scenario, lab: Lab) -> None:
+    def __init__(self, server: viser.ViserServer, layout: mp.SceneLayout, plan: DashboardPlan) -> None:
         self.server = server
         self.layout = layout
         sc = server.scene
@@ -184,10 +189,11 @@ class SceneView:
         self._arm_wxyz = np.tile([1.0, 0.0, 0.0, 0.0], (len(self._arm_pos), 1))
         self._arm_scale = np.zeros((len(self._arm_pos), 3))
         for i, rid in enumerate(self.robot_ids):
-            pb, wb = mp.viser_pose(lab.lab_T_base(rid))
+            robot = next(r for r in plan.robots if r.robot_id == rid)
+            pb, wb = mp.viser_pose(robot.lab_T_base)
             self.handles.append(sc.add_frame(f"/base/{rid}", axes_length=0.15, axes_radius=0.005, position=pb, wxyz=wb))
             self.handles.append(sc.add_label(f"/base/{rid}/label", rid, position=(0.0, 0.0, -0.05)))
-            self._set_arm(i, lab.robot_by_id(rid).q_seed_rad)
+            self._set_arm(i, robot.q_seed_rad)
         self.arms = None
         if self.robot_ids:
             verts, faces = mp.unit_cylinder_mesh(20)
@@ -200,11 +206,11 @@ class SceneView:
 
         # Mockups (actual TCP), ghosts (ODS target), trails, force arrows.
         sats = layout.satellites
-        init = {s.id: s for s in scenario.satellite}
+        init = {s.sat_id: s for s in plan.satellites}
         self.mockups = []
         ghost_pos, ghost_wxyz = [], []
         for s in sats:
-            T = layout.lab_T_R * se3(init[s.sat_id].position_m, init[s.sat_id].orientation_xyzw)
+            T = layout.lab_T_R * se3(init[s.sat_id].initial_position_m, init[s.sat_id].initial_orientation_xyzw)
             pos, wxyz = mp.viser_pose(T)
             ghost_pos.append(pos), ghost_wxyz.append(wxyz)
             frame = sc.add_frame(f"/sat/{s.sat_id}", axes_length=0.12, axes_radius=0.004, position=pos, wxyz=wxyz)
@@ -333,6 +339,8 @@ class Dashboard:
 
         self.scene: SceneView | None = None
         self.gui_dynamic: list[Any] = []
+        self.versions: dict[str, str] = {}
+        self._next_versions = 0.0
         self._load_scenario_locally(scenario_name, initial=True)
         self._build_static_gui()
         self._build_dynamic_gui()
@@ -344,18 +352,17 @@ class Dashboard:
 
     # ---- scenario ---------------------------------------------------------------------------------------------
     def _load_scenario_locally(self, name: str, initial: bool = False) -> None:
-        """Load scenario + lab and (re)build the scene and the mapping state."""
-        scenario = load_scenario(name)
-        lab = load_lab(self.lab_name or scenario.lab)
-        layout = mp.SceneLayout.from_config(scenario, lab)
+        """Compile the scenario's plan (in `--lab` or its own lab) and (re)build the scene and the mapping state."""
+        plan = load_plan(name, self.lab_name).dashboard
+        layout = mp.SceneLayout.from_plan(plan)
         with self.lock:
-            self.scenario_name, self.scenario, self.lab, self.layout = name, scenario, lab, layout
+            self.scenario_name, self.plan, self.layout = name, plan, layout
             settings = mp.PlotSettings(window_s=self.opts.window_s)
             self.plots = {
                 s.sat_id: mp.SatellitePlots(s.sat_id, bool(s.robot), self.t0_s, settings) for s in layout.satellites
             }
             self.trails = {s.sat_id: mp.Trail(TRAIL_SEGMENTS, TRAIL_STEP_M) for s in layout.satellites}
-            expected = mp.expected_services(scenario, self.opts.expect_recorder)
+            expected = mp.expected_services(plan, self.opts.expect_recorder)
             if initial:
                 self.health = mp.HealthTracker(expected, self.opts.stale_after_s)
             else:
@@ -371,24 +378,24 @@ class Dashboard:
             self._sent_ghosts: tuple = ()  # type: ignore[type-arg]
             if self.scene is not None:
                 self.scene.remove()
-            self.scene = SceneView(self.server, layout, scenario, lab)
-            self._subscribe(scenario)
+            self.scene = SceneView(self.server, layout, plan)
+            self._subscribe(plan)
 
-    def _subscribe(self, scenario: Scenario) -> None:
+    def _subscribe(self, plan: DashboardPlan) -> None:
         """(Re)declare the high-rate samplers for this scenario's robots, satellites and sensors."""
         for smp in self.samplers.values():
             smp.close()
         k, session = self.keys, self.bus.session
         self.samplers = {
             # newest robot state per frame: the scene and the 25 Hz tracking plots need no more
-            "robot": Sampler(session, [k.robot_state(r.id) for r in scenario.robot], RobotState, ROBOT_RING),
+            "robot": Sampler(session, [k.robot_state(r.robot_id) for r in plan.robots], RobotState, ROBOT_RING),
             # every ODS state (100 Hz): the history the isochronous error interpolates in
-            "sat": Sampler(session, [k.sat_state(s.id) for s in scenario.satellite], SatelliteState, SAT_RING),
+            "sat": Sampler(session, [k.sat_state(s.sat_id) for s in plan.satellites], SatelliteState, SAT_RING),
             # every contact wrench (500 Hz): force peaks of a collision last a few ms
-            "wrench": Sampler(session, [k.sat_wrench(s.id) for s in scenario.satellite], ContactWrench,
+            "wrench": Sampler(session, [k.sat_wrench(s.sat_id) for s in plan.satellites], ContactWrench,
                               WRENCH_RING),
             # newest raw reading per sensor, read by the 2 Hz health update
-            "raw": Sampler(session, [k.ft_raw(s.id) for s in scenario.sensor], RawWrench, 1),
+            "raw": Sampler(session, [k.ft_raw(s) for s in plan.sensors], RawWrench, 1),
         }
 
     # ---- GUI --------------------------------------------------------------------------------------------------
@@ -430,6 +437,7 @@ class Dashboard:
                 self.ods_buttons[cmd] = b
             self.ods_reply = gui.add_text("ODS reply", "", disabled=True)
             self.ods_state_md = gui.add_markdown("ODS: —")
+            self.versions_md = gui.add_markdown("Scenario per service: —")
         with self.tab_view:
             self.show_trails = gui.add_checkbox("Show trails", True)
             self.show_trails.on_update(lambda _e: self._set_visible("trails", self.show_trails.value))
@@ -446,28 +454,29 @@ class Dashboard:
         self.gain_widgets: dict[str, dict[str, Any]] = {}
         self.gain_replies: dict[str, Any] = {}
         with self.tab_gains:
-            for r in self.scenario.robot:
-                folder = gui.add_folder(f"Controller {r.id}")
+            for robot in self.plan.robots:
+                rid, gains = robot.robot_id, gains_msg(robot.gains)  # the gains the controller starts with
+                folder = gui.add_folder(f"Controller {rid}")
                 self.gui_dynamic.append(folder)
                 with folder:
                     w: dict[str, Any] = {}
                     for field, (label, lo, hi, step) in GAIN_SLIDERS.items():
-                        init = float(getattr(r.gains, field))
-                        w[field] = gui.add_slider(f"{label} ({r.id})", lo, max(hi, init), step, init)
-                    w["iterations"] = gui.add_slider(f"iterations ({r.id})", *ITERATIONS_RANGE, 1,
-                                                     int(min(max(r.gains.iterations, 1), ITERATIONS_RANGE[1])))
+                        init = float(getattr(gains, field))
+                        w[field] = gui.add_slider(f"{label} ({rid})", lo, max(hi, init), step, init)
+                    w["iterations"] = gui.add_slider(f"iterations ({rid})", *ITERATIONS_RANGE, 1,
+                                                     int(min(max(gains.iterations, 1), ITERATIONS_RANGE[1])))
                     for field, handle in w.items():
-                        handle.on_update(lambda e, rid=r.id, f=field: self._on_gain_slider(e, rid, f))
-                    read = gui.add_button(f"Read gains ({r.id})")
-                    read.on_click(lambda _e, rid=r.id: self.read_gains(rid))
-                    self.gain_replies[r.id] = gui.add_text(f"Gains reply ({r.id})", "", disabled=True)
-                    self.gain_widgets[r.id] = w
-                    self._gain_locks.setdefault(r.id, threading.Lock())
+                        handle.on_update(lambda e, rid=rid, f=field: self._on_gain_slider(e, rid, f))
+                    read = gui.add_button(f"Read gains ({rid})")
+                    read.on_click(lambda _e, rid=rid: self.read_gains(rid))
+                    self.gain_replies[rid] = gui.add_text(f"Gains reply ({rid})", "", disabled=True)
+                    self.gain_widgets[rid] = w
+                    self._gain_locks.setdefault(rid, threading.Lock())
         with self.tab_sensors:
             folder = gui.add_folder("Operator push / tare")
             self.gui_dynamic.append(folder)
             with folder:
-                ids = [s.id for s in self.scenario.sensor] or ["(none)"]
+                ids = list(self.plan.sensors) or ["(none)"]
                 self.sensor_dd = gui.add_dropdown("Sensor", ids, initial_value=ids[0])
                 self.push_dir = gui.add_vector3("Push direction (R)", (1.0, 0.0, 0.0), step=0.1)
                 self.push_mag = gui.add_number("Push force [N]", 1.0, min=0.0, max=50.0, step=0.1)
@@ -545,6 +554,8 @@ class Dashboard:
             self.ods_reply.value = text
             return text
         scenario = str(self.scenario_dd.value) if command == "load" else ""
+        if command == "load":
+            return self.load_scenario(scenario)
         req = OdsControlRequest(command=command, scenario=scenario, reason="dashboard")
         try:
             rep = self.bus.query(self.keys.ods_control, req, OdsControlReply, self.opts.query_timeout_s)[0]
@@ -558,6 +569,44 @@ class Dashboard:
         self.ods_reply.value = text
         log.info("ods command", extra={"command": command, "reply": text})
         return text
+
+    def load_scenario(self, name: str) -> str:
+        """Load `name` into every live service (ODS, controllers, sensors: `services.reload`), or into none when
+        one refuses (a robot moving, the scenario running); then show it here. Shows and returns the reply."""
+        peers = [p for p in self.bus.alive_peers() if p[0] in PLAN_SERVICES]
+        try:
+            res = load_everywhere(self.bus, self.keys, peers, name, self.opts.query_timeout_s)
+        except Exception as err:  # never let a bad reply kill the GUI thread
+            res = None
+            text = f"FAILED · load: {err}"
+        if res is not None:
+            text = _fmt_reply(res.ok, f"load {name} · {res.message}")
+            if res.ok and name != self.scenario_name:
+                self._reload(name)
+        self.ods_reply.value = text
+        self.refresh_versions()
+        self.workers.submit(self._quiet, self._ods_status)
+        log.info("load", extra={"scenario": name, "reply": text})
+        return text
+
+    def refresh_versions(self) -> dict[str, str]:
+        """Ask every live service which scenario version it runs; show `service/id: name@hash`."""
+        versions: dict[str, str] = {}
+        for service, ident in sorted(p for p in self.bus.alive_peers() if p[0] in PLAN_SERVICES):
+            try:
+                r = self.bus.query(self.keys.plan(service, ident), PlanRequest(op="status"), PlanReply,
+                                   self.opts.query_timeout_s)[0]
+                versions[f"{service}/{ident}"] = f"{r.scenario}@{r.scenario_hash}"
+            except QueryError:
+                versions[f"{service}/{ident}"] = "(no answer)"
+        self.versions = versions
+        mine = f"{self.plan.scenario.name}@{self.plan.scenario.content_hash}"
+        lines = [f"- {k}: `{v}`" + ("" if v == mine else " ⚠ differs from the dashboard's") for k, v in
+                 versions.items()]
+        content = "Scenario per service (dashboard: `" + mine + "`):\n" + ("\n".join(lines) or "- none alive")
+        if content != self.versions_md.content:
+            self.versions_md.content = content
+        return versions
 
     def _reload(self, name: str) -> None:
         try:
@@ -865,6 +914,9 @@ class Dashboard:
         if content != self.health_html.content:
             self.health_html.content = content
         self.estop.republish()  # keep the latch visible to late joiners and lossy links
+        if time.monotonic() >= self._next_versions:
+            self._next_versions = time.monotonic() + VERSIONS_PERIOD_S
+            self.workers.submit(self._quiet, self.refresh_versions)
         latest = self.estop_latest.get()
         if latest is not None and not self.estop.latched:
             e = latest.msg

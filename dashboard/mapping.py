@@ -23,7 +23,6 @@ import pinocchio as pin
 
 from services.controller.ur10e import Ur10eModel, build_ur10e
 from services.interfaces.convert import pose_se3, vec
-from services.interfaces.lab import Lab
 from services.interfaces.messages import (
     ContactWrench,
     RawWrench,
@@ -31,7 +30,7 @@ from services.interfaces.messages import (
     SatelliteState,
     ServiceStatus,
 )
-from services.interfaces.scenario import Scenario
+from services.plan import DashboardPlan
 
 # ---------------------------------------------------------------------------------------------------------------
 # The viser boundary: quaternion order
@@ -212,14 +211,14 @@ class SceneLayout:
     robot_of_sat: dict[str, str] = field(default_factory=dict)
 
     @classmethod
-    def from_config(cls, scenario: Scenario, lab: Lab) -> SceneLayout:
-        """Layout from a scenario and its lab calibration (robots not in the lab file raise KeyError)."""
+    def from_plan(cls, plan: DashboardPlan) -> SceneLayout:
+        """Layout from a scenario's dashboard plan (scenario + lab calibration, `services.plan`)."""
         sats = [
-            SatelliteLayout(s.id, tuple(s.size_m), s.robot, s.sensor, SAT_COLOURS[i % len(SAT_COLOURS)])
-            for i, s in enumerate(scenario.satellite)
+            SatelliteLayout(s.sat_id, s.size_m, s.robot, s.sensor, SAT_COLOURS[i % len(SAT_COLOURS)])
+            for i, s in enumerate(plan.satellites)
         ]
-        arms = {r.id: ArmKinematics(lab.lab_T_base(r.id), lab.flange_T_com(r.id)) for r in scenario.robot}
-        return cls(lab.lab_T_R(), sats, arms, {s.sat_id: s.robot for s in sats if s.robot})
+        arms = {r.robot_id: ArmKinematics(r.lab_T_base, r.flange_T_com) for r in plan.robots}
+        return cls(plan.lab_T_R, sats, arms, {s.sat_id: s.robot for s in sats if s.robot})
 
     def sat_index(self, sat_id: str) -> int | None:
         """Index of a satellite in `satellites`, or None."""
@@ -613,16 +612,11 @@ class _Peer:
     contact: ContactWrench | None = None
 
 
-def expected_services(scenario: Scenario | None, with_recorder: bool = True) -> list[tuple[str, str]]:
+def expected_services(plan: DashboardPlan | None, with_recorder: bool = True) -> list[tuple[str, str]]:
     """The (service, id) pairs a scenario runs (liveliness names of `orbitemu up`), dashboard included."""
-    out = [("ods", "ods")]
-    if scenario is not None:
-        out += [("controller", r.id) for r in scenario.robot]
-        out += [("ftsensor", s.id) for s in scenario.sensor]
-    if with_recorder:
-        out.append(("recorder", "recorder"))
-    out.append(("dashboard", "dashboard"))
-    return out
+    if plan is not None:
+        return plan.expected_services(with_recorder)
+    return [("ods", "ods"), *([("recorder", "recorder")] if with_recorder else []), ("dashboard", "dashboard")]
 
 
 class HealthTracker:

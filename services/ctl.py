@@ -15,6 +15,7 @@ import argparse
 import json
 import sys
 import time
+from typing import Any
 
 import msgspec
 import zenoh
@@ -52,6 +53,28 @@ def _gains_request(sets: list[str]) -> GainsRequest:
     return GainsRequest(op="set", **changes)  # type: ignore[arg-type]
 
 
+def _load_everywhere(session: Any, keys: Keys, scenario: str, timeout_s: float) -> int:
+    """`ctl load SCENARIO`: into every live service (ODS, controllers, sensors) or none (`services.reload`)."""
+    from services.reload import load_everywhere
+
+    class Queries:
+        def query(self, key: str, req: Any, reply_type: Any, t: float) -> Any:
+            return query(session, key, req, reply_type, t)
+
+    peers = []
+    for r in session.liveliness().get(keys.alive_all, timeout=timeout_s):
+        if r.ok is not None:
+            parsed = keys.parse_alive(str(r.ok.key_expr))
+            if parsed:
+                peers.append(parsed)
+    res = load_everywhere(Queries(), keys, peers, scenario, timeout_s)  # type: ignore[arg-type]
+    print(("OK" if res.ok else "FAILED") + f" · {res.message}")
+    for rep in res.replies:
+        print(f"  {rep.service}/{rep.id}: {rep.scenario}@{rep.scenario_hash}" + (f" ({rep.message})" if rep.message
+                                                                               else ""))
+    return 0 if res.ok else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     """CLI entry point."""
     p = argparse.ArgumentParser(prog="orbitemu ctl", description="Operate a running scenario.",
@@ -74,6 +97,8 @@ def main(argv: list[str] | None = None) -> int:
         with zenoh.open(make_config(opts)) as session:
             time.sleep(0.3)  # let the links come up and the remote declarations arrive (STACK_NOTES)
             cmd = args.command
+            if cmd == "load" and args.target:
+                return _load_everywhere(session, keys, args.target, args.timeout)
             if cmd in ("start", "pause", "resume", "reset", "stop", "status", "load"):
                 req = OdsControlRequest(command=cmd, scenario=args.target, reason=args.reason)
                 reply = query(session, keys.ods_control, req, OdsControlReply, args.timeout)[0]

@@ -79,7 +79,7 @@ class Simulation:
             sid: FtSensorNode(self.bus, self.keys, sp, sensor_backend_factory(sp)) for sid, sp in plan.sensors.items()
         }
         lab, ov = plan.lab_name, plan.overrides
-        self.ods = OdsNode(self.bus, self.keys, plan.ods, loader=lambda name: load_plan(name, lab, ov).ods)
+        self.ods = OdsNode(self.bus, self.keys, plan.ods, loader=lambda name: load_plan(name, lab, ov))
         self.controllers = {
             rid: ControllerNode(self.bus, self.keys, cp, backend_factory=lambda model, q0: SimRobot(model, q0))
             for rid, cp in plan.controllers.items()

@@ -32,6 +32,7 @@ from services.interfaces.messages import (
     Wrench,
 )
 from services.interfaces.scenario import load_scenario
+from services.plan import load_plan
 
 RNG = np.random.default_rng(7)
 Z3 = Vector3(0.0, 0.0, 0.0)
@@ -115,15 +116,15 @@ def test_segment_instance_maps_the_unit_cylinder_axis_onto_the_segment() -> None
 
 @pytest.fixture(scope="module")
 def collision():
-    """The collision scenario and its lab file."""
+    """The collision scenario's dashboard plan and its lab file."""
     sc = load_scenario("collision")
-    return sc, load_lab(sc.lab)
+    return load_plan("collision").dashboard, load_lab(sc.lab)
 
 
 def test_arm_frames_match_the_ur_dh_product(collision) -> None:
     """Truth: UR's classic DH product Π Rz(θ)Tz(d)Tx(a)Rx(α) gives the flange in the base frame."""
     sc, lab = collision
-    layout = mp.SceneLayout.from_config(sc, lab)
+    layout = mp.SceneLayout.from_plan(sc)
     for rid, arm in layout.arms.items():
         for _ in range(5):
             q = RNG.uniform(-math.pi, math.pi, size=6)
@@ -141,7 +142,7 @@ def test_arm_frames_match_the_ur_dh_product(collision) -> None:
 def test_mockup_from_tcp_R_coincides_with_the_arm_tcp(collision) -> None:
     """Truth: a controller reports tcp_R = base_T_R⁻¹ · base_T_tcp; drawn via lab_T_R it lands on the arm's TCP."""
     sc, lab = collision
-    layout = mp.SceneLayout.from_config(sc, lab)
+    layout = mp.SceneLayout.from_plan(sc)
     for rid, arm in layout.arms.items():
         q = np.array(lab.robot_by_id(rid).q_seed_rad)
         base_T_tcp = arm.model.tcp_pose(q)
@@ -152,8 +153,8 @@ def test_mockup_from_tcp_R_coincides_with_the_arm_tcp(collision) -> None:
 
 def test_arm_instances_shapes_and_link_lengths(collision) -> None:
     """Truth: the upper arm and forearm cylinders are |a2| and |a3| long (UR DH table), at any joint angles."""
-    sc, lab = collision
-    arm = mp.SceneLayout.from_config(sc, lab).arms["robot_2"]
+    sc, _lab = collision
+    arm = mp.SceneLayout.from_plan(sc).arms["robot_2"]
     inst = arm.instances(RNG.uniform(-2, 2, size=6))
     n = mp.ARM_INSTANCES
     assert inst.positions.shape == (n, 3) and inst.wxyzs.shape == (n, 4) and inst.scales.shape == (n, 3)
@@ -165,8 +166,8 @@ def test_arm_instances_shapes_and_link_lengths(collision) -> None:
 
 def test_arm_rejects_malformed_joint_vectors(collision) -> None:
     """A wrong-length or non-finite q is refused with a message naming what is allowed."""
-    sc, lab = collision
-    arm = mp.SceneLayout.from_config(sc, lab).arms["robot_1"]
+    sc, _lab = collision
+    arm = mp.SceneLayout.from_plan(sc).arms["robot_1"]
     with pytest.raises(ValueError, match="6 finite joint angles"):
         arm.frames_lab([0.0] * 5)
     with pytest.raises(ValueError, match="finite"):
@@ -175,8 +176,8 @@ def test_arm_rejects_malformed_joint_vectors(collision) -> None:
 
 def test_layout_places_R_as_the_lab_file_says(collision) -> None:
     """Truth (deploy/labs/default.toml): R x = lab z, R y = lab x, R z = lab y, origin 1.1 m above the floor."""
-    sc, lab = collision
-    layout = mp.SceneLayout.from_config(sc, lab)
+    sc, _lab = collision
+    layout = mp.SceneLayout.from_plan(sc)
     assert [s.sat_id for s in layout.satellites] == ["sat1", "sat2"]
     assert layout.robot_of_sat == {"sat1": "robot_1", "sat2": "robot_2"}
     pose = Pose(Vector3(0.2, 0.0, 0.0), Quaternion(0.0, 0.0, 0.0, 1.0))

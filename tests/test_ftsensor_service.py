@@ -27,7 +27,6 @@ from services.interfaces.messages import (
     SensorCommandRequest,
     Time,
 )
-from services.interfaces.scenario import load_scenario
 from tests.support import Proc, ZenohTap, free_port, orbitemu, wait_until
 
 pytestmark = pytest.mark.live
@@ -159,8 +158,9 @@ def test_can_fault_marks_the_wrench_faulty_within_one_poll() -> None:
         drv.start()
         return CanBackend(drv, emulator, sim)  # type: ignore[arg-type]
 
-    sc = load_scenario("collision")
-    node = FtSensorNode(bus, keys, sc, load_lab(sc.lab), "ft_1", factory)
+    from services.plan import load_plan
+
+    node = FtSensorNode(bus, keys, load_plan("collision").sensor("ft_1"), factory)
     loop = FixedRateLoop(node.rate_hz)
     thread = threading.Thread(target=loop.run, args=(lambda _t: (bus.poll_queries(), node.tick(bus.clock.now_ns())),
                                                      stop), daemon=True)

@@ -58,6 +58,8 @@ def sample(typ: type[msgspec.Struct]) -> msgspec.Struct:
         m.GainsReply: lambda: m.GainsReply(ok=True, gains=m.Gains(1, 2, 3, 4, 5, 6)),
         m.SensorCommandRequest: lambda: m.SensorCommandRequest(command="push", magnitude_n=1.0, duration_s=0.2),
         m.SensorCommandReply: lambda: m.SensorCommandReply(ok=False, message="no"),
+        m.PlanRequest: lambda: m.PlanRequest(op="load", scenario="collision"),
+        m.PlanReply: lambda: m.PlanReply(ok=True, service="ods", id="ods", scenario="c", scenario_hash="0123"),
     }[typ]()
 
 

@@ -33,7 +33,8 @@ from services.interfaces.messages import (
     Time,
     Vector3,
 )
-from services.plan import ControllerPlan
+from services.plan import ControllerPlan, RunPlan, ScenarioVersion, load_plan
+from services.reload import serve_plan
 from services.runtime.bus import Bus, Latest
 from services.runtime.service import Node, arrived_this_period
 
@@ -43,6 +44,8 @@ log = logging.getLogger("orbitemu.controller")
 TARGET_EVERY = 5
 #: Run states of the ODS in which the controller holds instead of tracking.
 HOLD_RUN_STATES = ("paused", "stopped")
+#: A robot whose joints turn faster than this is moving: it does not switch scenario [rad/s].
+MOVING_RAD_S = 1e-3
 
 
 def solver_for(plan: ControllerPlan, model: Ur10eModel) -> IKSolver:
@@ -98,16 +101,50 @@ class ControllerNode(Node):
         keys: Keys,
         plan: ControllerPlan,
         backend_factory: Callable[[Ur10eModel, np.ndarray], RobotBackend],
+        loader: Callable[[str], RunPlan] | None = None,
     ) -> None:
+        """`backend_factory(model, q0)`: the robot; `loader(name)`: another scenario's run plan, for a reload
+        (`services.reload`; default: that scenario in its own lab)."""
         self.bus, self.keys = bus, keys
-        self.plan = plan
         robot_id = plan.robot_id
         self.ident = robot_id
+        self._sat_states: dict[str, Latest[SatelliteState]] = {}
+        self._version = plan.scenario
+        #: the scenario loaded last does not use this robot: hold, track nothing
+        self.unassigned = False
+        self._configure(plan)
+        self._servo_backlog_s = 0.0
+        seed = np.asarray(plan.q_seed_rad, float)
+        base_T_tcp0 = self.base_T_R * pose_se3(
+            pose_msg(pin.SE3(pin.Quaternion(np.asarray(plan.initial_orientation_xyzw)).matrix(),
+                             np.asarray(plan.initial_position_m, float)))
+        )
+        q0 = initial_joints(self.model, base_T_tcp0, seed) if plan.start_at_target else seed
+        self.backend: RobotBackend = backend_factory(self.model, q0)
+        self._estop = bus.latest(keys.estop, EStop)
+        self._pub_state = bus.publisher(keys.robot_state(robot_id))
+        self._pub_target = bus.publisher(keys.robot_target(robot_id))
+        bus.queryable(keys.robot_gains(robot_id), GainsRequest, self.gains_query)
+        serve_plan(bus, keys, self, loader or (lambda name: load_plan(name)))
+        self.cycle = 0
+        self.overruns = 0
+        self._last_ns: int | None = None
+        self._estop_engaged = False
+        self._last_wrench_stamp = -1
+        self.latency_s = 0.0
+        self.last_output: ControlOutput | None = None
+        self._mode, self._reason = "holding", "no_target"
+        log.info("controller ready", extra={"robot": robot_id, "satellite": self.sat_id, "scenario":
+                                            plan.scenario.label(), "solver": self.solver.name,
+                                            "q0": np.round(q0, 4).tolist()})
+
+    def _configure(self, plan: ControllerPlan) -> None:
+        """Everything that follows from the plan: frames, model, solver, control logic, the satellite followed."""
+        self.plan = plan
         self.phase_s = plan.phase_s
         self.sat_id = plan.sat_id
         self.rate_hz = plan.rate_hz
         self.cycle_s = 1.0 / self.rate_hz
-        self._servo_backlog_s = 0.0
         self.base_T_R = plan.base_T_R
         self.R_T_base = self.base_T_R.inverse()
         # Constant pieces of the frame transformations, cached (the arrays are pinocchio's own, so the products
@@ -120,29 +157,44 @@ class ControllerNode(Node):
         self._data = self.model.model.createData()
         self.solver = solver_for(plan, self.model)
         self.core = ControllerCore(self.model, self.solver, plan.control)
-        seed = np.asarray(plan.q_seed_rad, float)
-        base_T_tcp0 = self.base_T_R * pose_se3(
-            pose_msg(pin.SE3(pin.Quaternion(np.asarray(plan.initial_orientation_xyzw)).matrix(),
-                             np.asarray(plan.initial_position_m, float)))
-        )
-        q0 = initial_joints(self.model, base_T_tcp0, seed) if plan.start_at_target else seed
-        self.backend: RobotBackend = backend_factory(self.model, q0)
-        self._sat_state = bus.latest(keys.sat_state(self.sat_id), SatelliteState)
-        self._estop = bus.latest(keys.estop, EStop)
-        self._pub_state = bus.publisher(keys.robot_state(robot_id))
-        self._pub_target = bus.publisher(keys.robot_target(robot_id))
-        bus.queryable(keys.robot_gains(robot_id), GainsRequest, self.gains_query)
-        self.cycle = 0
-        self.overruns = 0
-        self._last_ns: int | None = None
-        self._estop_engaged = False
-        self._last_wrench_stamp = -1
-        self.latency_s = 0.0
-        self.last_output: ControlOutput | None = None
-        self._mode, self._reason = "holding", "no_target"
-        log.info("controller ready", extra={"robot": robot_id, "satellite": self.sat_id, "scenario":
-                                            plan.scenario.label(), "solver": self.solver.name,
-                                            "q0": np.round(q0, 4).tolist()})
+        old = getattr(self, "_sat_state", None)
+        latest = self._sat_states.get(self.sat_id)
+        if latest is None:
+            latest = self._sat_states[self.sat_id] = self.bus.latest(self.keys.sat_state(self.sat_id),
+                                                                     SatelliteState)
+        if old is not None and old is not latest:
+            latest.notify = old.notify  # the live loop's wake-up follows the satellite
+        self._sat_state = latest
+
+    # ---- the run plan (services.reload) ----------------------------------------------------------------------
+    def plan_version(self) -> ScenarioVersion:
+        """The scenario version this controller runs."""
+        return self._version
+
+    def check_reload(self, plan: RunPlan) -> str:
+        """Refuse while the robot moves: tracking a running scenario, or its joints still turning."""
+        rec = self._sat_state.get()
+        if self._mode == "tracking" and rec is not None and rec.msg.run_state == "running" and not self.unassigned:
+            return f"robot {self.ident} is tracking a running scenario: pause or stop it first"
+        dq = self.backend.read().dq
+        if float(np.max(np.abs(dq))) > MOVING_RAD_S:
+            return f"robot {self.ident} is moving (|dq| up to {float(np.max(np.abs(dq))):.3f} rad/s)"
+        cp = plan.controllers.get(self.ident)
+        if cp is not None and cp.rate_hz != self.rate_hz:
+            return f"robot {self.ident}: the new scenario's rate {cp.rate_hz:g} Hz needs a restart"
+        return ""
+
+    def apply_reload(self, plan: RunPlan) -> str:
+        """Take the new plan (the robot stays where it is: the controller drives it to the new target), or hold
+        if the new scenario does not use this robot."""
+        self._version = plan.scenario
+        cp = plan.controllers.get(self.ident)
+        if cp is None:
+            self.unassigned = True
+            return f"robot {self.ident} is not used by {plan.scenario.name}: holding"
+        self.unassigned = False
+        self._configure(cp)
+        return ""
 
     # ---- gains queryable ---------------------------------------------------------------------------------------
     def gains_query(self, req: GainsRequest) -> GainsReply:
@@ -197,7 +249,7 @@ class ControllerNode(Node):
                 log.info("e-stop released", extra={"source": es.msg.source})
             self._estop_engaged = es.msg.engaged
         meas = self.backend.read()
-        rec = self._sat_state.get()
+        rec = self._sat_state.get() if not self.unassigned else None
         target = None
         hold = ""
         if rec is not None:

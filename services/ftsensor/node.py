@@ -55,7 +55,8 @@ from services.interfaces.messages import (
     Vector3,
     Wrench,
 )
-from services.plan import SensorPlan
+from services.plan import RunPlan, ScenarioVersion, SensorPlan, load_plan
+from services.reload import serve_plan
 from services.runtime.bus import Bus, Inbox, Latest
 from services.runtime.service import Node
 
@@ -176,11 +177,34 @@ class FtSensorNode(Node):
         keys: Keys,
         plan: SensorPlan,
         backend_factory: Callable[[SimBackend], SimBackend | CanBackend] | None = None,
+        loader: Callable[[str], RunPlan] | None = None,
     ) -> None:
-        """`backend_factory(sim)`: the backend to read (default: the simulated physics `sim` itself)."""
+        """`backend_factory(sim)`: the backend to read (default: the simulated physics `sim` itself);
+        `loader(name)`: another scenario's run plan, for a reload (`services.reload`)."""
         sensor_id = plan.sensor_id
-        self.bus, self.keys, self.ident, self.phase_s = bus, keys, sensor_id, plan.phase_s
+        self.bus, self.keys, self.ident = bus, keys, sensor_id
+        self._version = plan.scenario
+        #: the scenario loaded last does not use this sensor: publish nothing
+        self.unassigned = False
+        self._configure(plan, backend_factory)
+        bus.queryable(keys.ft_command(sensor_id), SensorCommandRequest, self.command)
+        serve_plan(bus, keys, self, loader or (lambda name: load_plan(name)))
+        self._t_scn_prev: float | None = None
+        self.fault = ""
+        self.faults = 0
+        self.samples = 0
+        self._last_fault_logged = ""
+        log.info("sensor ready", extra={"sensor": sensor_id, "backend": self.backend.name, "satellite": self.sat_id,
+                                        "contact_pose_source": self.pose_source, "scenario": plan.scenario.label(),
+                                        "feels_pushes": bool(plan.pushes)})
+
+    def _configure(self, plan: SensorPlan,
+                   backend_factory: Callable[[SimBackend], SimBackend | CanBackend] | None = None) -> None:
+        """Everything that follows from the plan; the backend is made on the first call and keeps its hardware
+        afterwards (only the simulated physics it feels is replaced)."""
+        bus, keys, sensor_id = self.bus, self.keys, self.ident
         self.plan = plan
+        self.phase_s = plan.phase_s
         self.rate_hz = plan.rate_hz
         self.sat_id = plan.sat_id
         self.robot_id = plan.robot_id
@@ -196,7 +220,14 @@ class FtSensorNode(Node):
         self._com_T_sensor = pose_of_se3(self.com_T_sensor)
         self.pose_source = plan.contact.pose_source
         sim = SimBackend(SimSensor(plan.sim, rng_seed=plan.rng_seed), self.sensor_T_com, self.lab_T_R)
-        self.backend = backend_factory(sim) if backend_factory is not None else sim
+        old: SimBackend | CanBackend | None = getattr(self, "backend", None)
+        if old is None:
+            self.backend = backend_factory(sim) if backend_factory is not None else sim
+        elif isinstance(old, CanBackend):
+            if old.physics is not None:
+                old.physics = sim
+        else:
+            self.backend = sim
         self.processor = WrenchProcessor(plan.processing)
         self.processor.start_tare()
         # the scripted pushes this sensor feels (scenario time), if the plan gave them to it (else the ODS's)
@@ -233,15 +264,32 @@ class FtSensorNode(Node):
         self._deadband_f, self._deadband_t = plan.deadband_force_n, plan.deadband_torque_nm
         self._pub_raw = bus.publisher(keys.ft_raw(sensor_id))
         self._pub_wrench = bus.publisher(keys.sat_wrench(self.sat_id))
-        bus.queryable(keys.ft_command(sensor_id), SensorCommandRequest, self.command)
-        self._t_scn_prev: float | None = None
-        self.fault = ""
-        self.faults = 0
-        self.samples = 0
-        self._last_fault_logged = ""
-        log.info("sensor ready", extra={"sensor": sensor_id, "backend": self.backend.name, "satellite": self.sat_id,
-                                        "contact_pose_source": self.pose_source, "scenario": plan.scenario.label(),
-                                        "feels_pushes": bool(plan.pushes)})
+
+    # ---- the run plan (services.reload) ----------------------------------------------------------------------
+    def plan_version(self) -> ScenarioVersion:
+        """The scenario version this sensor runs."""
+        return self._version
+
+    def check_reload(self, plan: RunPlan) -> str:
+        """A sensor only measures: it can always switch (it tares again), if its rate stays."""
+        sp = plan.sensors.get(self.ident)
+        if sp is not None and sp.rate_hz != self.rate_hz:
+            return f"sensor {self.ident}: the new scenario's rate {sp.rate_hz:g} Hz needs a restart"
+        if sp is not None and sp.backend != self.plan.backend:
+            return f"sensor {self.ident}: the new scenario's backend {sp.backend} needs a restart"
+        return ""
+
+    def apply_reload(self, plan: RunPlan) -> str:
+        """Take the new plan and tare again, or fall silent if the new scenario does not use this sensor."""
+        self._version = plan.scenario
+        sp = plan.sensors.get(self.ident)
+        if sp is None:
+            self.unassigned = True
+            return f"sensor {self.ident} is not used by {plan.scenario.name}: silent"
+        self.unassigned = False
+        self._configure(sp)
+        self._t_scn_prev = None
+        return ""
 
     # ---- commands ---------------------------------------------------------------------------------------------
     def command(self, req: SensorCommandRequest) -> SensorCommandReply:
@@ -360,6 +408,8 @@ class FtSensorNode(Node):
 
     def tick(self, now_ns: int) -> None:
         """Read, process, publish raw and contact wrenches (one reading per emulated-contact packet)."""
+        if self.unassigned:  # not part of the scenario loaded last: its satellite is not ours
+            return
         world, lab_T_sensor, contacts = self._world(now_ns)
         if not contacts or world is None:
             self._measure(now_ns, world, lab_T_sensor, None)

@@ -63,6 +63,10 @@ class Keys:
         """Queryable: tare / clear_fault / push (ftsensor)."""
         return f"{self.prefix}/ft/{sensor}/command"
 
+    def plan(self, service: str, ident: str) -> str:
+        """Queryable: the scenario version a service runs; check / load another one (every node)."""
+        return f"{self.prefix}/plan/{service}/{ident}"
+
     @property
     def ods_control(self) -> str:
         """Queryable: load / start / pause / resume / reset / stop (ods)."""

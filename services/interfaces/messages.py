@@ -359,6 +359,33 @@ class SensorCommandReply(msgspec.Struct, frozen=True, gc=False):
     fault: str = ""
 
 
+PLAN_OPS = ("status", "check", "load")
+
+
+class PlanRequest(msgspec.Struct, frozen=True, gc=False):
+    """`emu/plan/{service}/{id}` request: which scenario version do you run (`status`), could you load
+    `scenario` now (`check`: compiles its plan, refuses while a robot moves), load it (`load`)."""
+
+    SCHEMA: ClassVar[str] = "orbitemu.PlanRequest"
+
+    op: str = "status"
+    scenario: str = ""
+
+
+class PlanReply(msgspec.Struct, frozen=True, gc=False):
+    """`emu/plan/{service}/{id}` reply: the scenario (name and content hash) the service runs after the request;
+    `ok` False with the reason in `message` when it refused."""
+
+    SCHEMA: ClassVar[str] = "orbitemu.PlanReply"
+
+    ok: bool
+    service: str
+    id: str
+    scenario: str
+    scenario_hash: str
+    message: str = ""
+
+
 #: Every published or exchanged message type, for schema export and tests that walk them all.
 ALL_MESSAGES: tuple[type[msgspec.Struct], ...] = (
     SatelliteState,
@@ -375,4 +402,6 @@ ALL_MESSAGES: tuple[type[msgspec.Struct], ...] = (
     GainsReply,
     SensorCommandRequest,
     SensorCommandReply,
+    PlanRequest,
+    PlanReply,
 )

@@ -39,7 +39,8 @@ from services.interfaces.messages import (
 from services.interfaces.tomlconfig import ConfigError
 from services.ods.engine import OdsEngine
 from services.ods.forces import external_forces
-from services.plan import OdsPlan, load_plan
+from services.plan import OdsPlan, RunPlan, ScenarioVersion, load_plan
+from services.reload import serve_plan
 from services.runtime.bus import Bus, Inbox, Publisher
 from services.runtime.service import Node, arrived_this_period
 
@@ -73,18 +74,34 @@ class OdsNode(Node):
     ident = "ods"
 
     def __init__(self, bus: Bus, keys: Keys, plan: OdsPlan,
-                 loader: Callable[[str], OdsPlan] | None = None) -> None:
-        """`plan`: what to run; `loader(name)`: the plan of another scenario for `load` (default: that scenario in
-        its own lab, run as the files say)."""
+                 loader: Callable[[str], RunPlan] | None = None) -> None:
+        """`plan`: what to run; `loader(name)`: the run plan of another scenario for `load` (default: that
+        scenario in its own lab, run as the files say)."""
         self.bus, self.keys = bus, keys
-        self.loader: Callable[[str], OdsPlan] = loader or (lambda name: load_plan(name).ods)
+        self.loader: Callable[[str], RunPlan] = loader or (lambda name: load_plan(name))
         self._inboxes: dict[str, Inbox[ContactWrench]] = {}
+        self._all_inboxes: dict[str, Inbox[ContactWrench]] = {}
         self._pubs: dict[str, Publisher] = {}
         self.pause_reason = ""
         #: Start by itself once every peer is alive (`orbitemu ods --start`).
         self.autostart = False
         self._load(plan)
         bus.queryable(keys.ods_control, OdsControlRequest, self.control)
+        serve_plan(bus, keys, self, self.loader)
+
+    # ---- the run plan (services.reload) ----------------------------------------------------------------------
+    def plan_version(self) -> ScenarioVersion:
+        """The scenario version the ODS runs."""
+        return self.plan.scenario
+
+    def check_reload(self, plan: RunPlan) -> str:
+        """The ODS switches scenario only while it does not integrate one."""
+        return "pause or stop before loading another scenario" if self.run_state == "running" else ""
+
+    def apply_reload(self, plan: RunPlan) -> str:
+        """Load the new plan (state `loaded`, scenario time 0)."""
+        self._load(plan.ods)
+        return ""
 
     # ---- scenario -------------------------------------------------------------------------------------------
     def _load(self, plan: OdsPlan) -> None:
@@ -101,9 +118,14 @@ class OdsNode(Node):
         self.wrenches = self.forces.held.input
         self.packets = self.forces.packets.packets
         self.peers = [Peer(service, ident) for service, ident in plan.peers]
+        notify = next((ib.notify for ib in self._inboxes.values()), None)  # the live loop's wake-up
         for s in plan.satellites:
-            if s.sensor and s.id not in self._inboxes:
-                self._inboxes[s.id] = self.bus.inbox(self.keys.sat_wrench(s.id), ContactWrench, maxlen=512)
+            if s.sensor and s.id not in self._all_inboxes:
+                self._all_inboxes[s.id] = self.bus.inbox(self.keys.sat_wrench(s.id), ContactWrench, maxlen=512)
+                self._all_inboxes[s.id].notify = notify
+        # only this plan's measured satellites are read (a reload to fewer satellites leaves the others unread)
+        self._inboxes = {s.id: self._all_inboxes[s.id] for s in plan.satellites if s.sensor}
+        for s in plan.satellites:
             if s.id not in self._pubs:
                 self._pubs[s.id] = self.bus.publisher(self.keys.sat_state(s.id))
         self._sat_index = {s.id: i for i, s in enumerate(plan.satellites)}
@@ -158,7 +180,7 @@ class OdsNode(Node):
             if self.run_state == "running":
                 return self._reply(False, "pause or stop before loading another scenario")
             try:
-                plan = self.loader(req.scenario or self.scenario_name)
+                plan = self.loader(req.scenario or self.scenario_name).ods
             except (ConfigError, ValueError, FileNotFoundError, KeyError) as err:
                 return self._reply(False, str(err).strip('"'))
             self._load(plan)

@@ -25,7 +25,7 @@ def _make(bus: ZenohBus, cfg: ServiceConfig, args: argparse.Namespace) -> OdsNod
     # the sensors' backends decide who applies the scripted pushes: the ODS must run the sensors' plan
     overrides = Overrides(sensor_backend=dict(args.sensor_backend or ()))
     plan = load_plan(cfg.scenario, cfg.lab, overrides)
-    node = OdsNode(bus, Keys(cfg.key_prefix), plan.ods, loader=lambda name: load_plan(name, cfg.lab, overrides).ods)
+    node = OdsNode(bus, Keys(cfg.key_prefix), plan.ods, loader=lambda name: load_plan(name, cfg.lab, overrides))
     node.autostart = bool(args.start)
     return node
 

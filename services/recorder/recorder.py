@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from services.interfaces.lab import resolve_lab_path
-from services.interfaces.scenario import load_scenario, resolve_scenario_path
+from services.plan import load_plan
 from services.recorder.writer import COMPRESSIONS, RecordingWriter, attachments_for
 from services.runtime.bus import key_matches
 from services.runtime.service import Node, ServiceConfig, run_node_service
@@ -157,8 +157,8 @@ def make_recorder(bus: ZenohBus, cfg: ServiceConfig, args: argparse.Namespace) -
     out = _option(args, opts, "out", "") or time.strftime("run-%Y%m%d-%H%M%S.mcap", time.gmtime())
     scenario_path = lab_path = None
     if cfg.scenario:
-        scenario_path = resolve_scenario_path(cfg.scenario)
-        lab_path = resolve_lab_path(cfg.lab or load_scenario(scenario_path).lab)
+        rec_plan = load_plan(cfg.scenario, cfg.lab).recorder  # the files as every block runs them
+        scenario_path, lab_path = rec_plan.scenario_path, rec_plan.lab_path
     elif cfg.lab:
         lab_path = resolve_lab_path(cfg.lab)
     split_mb = _option(args, opts, "split_mb", None)

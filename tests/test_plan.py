@@ -1,0 +1,196 @@
+"""The run plan (`services.plan`): every cross-block decision in one place, checked end to end.
+
+The decision with the most consequence is who applies a scripted push. Truth: a push of impulse J on a free
+satellite of mass m changes its velocity by J/m (Newton), whatever way the run is wired — applied once. A
+double count (the ODS adding it *and* a simulated sensor feeling it) gives 2·J/m; a missing one 0.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.interfaces.keys import Keys
+from services.interfaces.messages import OdsControlRequest, SatelliteState
+from services.ods.node import OdsNode
+from services.plan import Overrides, load_plan
+from services.runtime.bus import LocalBus
+from services.runtime.clock import SimClock
+from services.sim import Simulation
+
+MASS_KG = 4.0
+PUSH_T_S, PUSH_DUR_S = 1.0, 0.2
+PUSH_F = (0.0, 2.0, 0.0)  # J = 0.4 N·s → Δv = 0.1 m/s along y
+#: 1 %: the issue's bound. The measured path adds sensor noise (0.01 N per axis at 500 Hz: over the 0.2 s push
+#: σ ≈ 0.01·√100·0.002 = 2e-4 N·s, 0.05 % of J), the tare residual (≈ 1e-3 N · 0.2 s, 0.05 %) and, over CAN, the
+#: counts quantisation (≈ 0.01 N, 0.5 % worst case, averaging out); a double count would be off by 100 %.
+TOL = 0.01
+
+SCENARIO = """
+lab = "default"
+[scenario]
+name = "push_once"
+[ods]
+publish_hz = 100.0
+[[satellite]]
+id = "sat1"
+mass_kg = {mass}
+robot = "robot_1"
+sensor = "ft_1"
+[[satellite.push]]
+t_s = {t}
+duration_s = {d}
+force_n = [{fx}, {fy}, {fz}]
+[[robot]]
+id = "robot_1"
+[[sensor]]
+id = "ft_1"
+backend = "{backend}"
+"""
+
+
+def write_scenario(tmp: Path, backend: str) -> Path:
+    """A one-satellite scenario with one push and a sensor of the given backend."""
+    p = tmp / f"push_once_{backend}.toml"
+    p.write_text(SCENARIO.format(mass=MASS_KG, t=PUSH_T_S, d=PUSH_DUR_S, fx=PUSH_F[0], fy=PUSH_F[1], fz=PUSH_F[2],
+                                 backend=backend))
+    return p
+
+
+def expected_dv() -> np.ndarray:
+    return np.asarray(PUSH_F) * PUSH_DUR_S / MASS_KG
+
+
+def velocity_at(states: list[SatelliteState], t_scn: float) -> np.ndarray:
+    for m in states:
+        if m.run_state == "running" and m.scenario_time_s >= t_scn:
+            v = m.twist.linear
+            return np.array([v.x, v.y, v.z])
+    raise AssertionError(f"no running state at t={t_scn}")
+
+
+def assert_applied_once(states: list[SatelliteState]) -> None:
+    dv = velocity_at(states, PUSH_T_S + PUSH_DUR_S + 0.1) - velocity_at(states, PUSH_T_S - 0.1)
+    exp = expected_dv()
+    assert np.linalg.norm(dv - exp) <= TOL * np.linalg.norm(exp), (dv, exp)
+
+
+# ---- the decisions, as compiled ------------------------------------------------------------------------------
+
+
+def test_who_applies_the_push_is_decided_once(tmp_path: Path) -> None:
+    """A `can` sensor: live on real CAN nobody feels the scripted push, so the ODS applies it; under simulate
+    (the sensor becomes simulated) or on the CAN device emulator (fed by the simulated physics) the sensor feels
+    it and the ODS does not. A sim sensor always feels it. The two blocks' plans always agree."""
+    can = write_scenario(tmp_path, "can")
+    sim = write_scenario(tmp_path, "sim")
+    cases = {
+        ("can", "live"): (load_plan(can), "ods"),
+        ("can", "simulate"): (load_plan(can, overrides=Overrides(simulate=True)), "sensor"),
+        ("can", "emulator"): (load_plan(can, overrides=Overrides(sensor_backend={"ft_1": "can_emulator"})), "sensor"),
+        ("sim", "live"): (load_plan(sim), "sensor"),
+        ("sim", "forced can"): (load_plan(sim, overrides=Overrides(sensor_backend={"ft_1": "can"})), "ods"),
+    }
+    for case, (plan, applier) in cases.items():
+        sat = plan.ods.satellites[0]
+        assert sat.push_applier == applier, case
+        ods_pushes, sensor_pushes = plan.ods.direct_pushes[0], plan.sensor("ft_1").pushes
+        assert len(ods_pushes) + len(sensor_pushes) == 1, case  # exactly one block has it
+        assert (len(sensor_pushes) == 1) == (applier == "sensor"), case
+    assert cases[("can", "simulate")][0].sensor("ft_1").backend == "sim"
+    assert cases[("can", "live")][0].sensor("ft_1").backend == "can"
+
+
+def test_defaults_come_from_the_cores() -> None:
+    """A key the file leaves out takes the default of the core type that uses it (one definition)."""
+    from services.controller.core import ControllerParams
+    from services.core.contact import ContactParams
+    from services.core.ik import IKGains
+
+    plan = load_plan("free_floating")
+    cp = plan.controller("robot_1")
+    d = ControllerParams()
+    assert (cp.control.workspace_min_m, cp.control.workspace_max_m) == (d.workspace_min_m, d.workspace_max_m)
+    assert cp.control.feedforward_s == d.feedforward_s and cp.control.stale_timeout_s == d.stale_timeout_s
+    assert cp.solver.gains == IKGains()
+    assert plan.sensor("ft_1").contact.params == ContactParams()  # free_floating has no [contact]
+    # what a file says wins over the core default
+    assert load_plan("collision").sensor("ft_1").contact.params.max_substep_s == 0.0005
+
+
+def test_scenario_version_changes_with_content(tmp_path: Path) -> None:
+    """The content hash identifies what a service runs: same file → same hash, another push → another hash."""
+    a = load_plan(write_scenario(tmp_path, "sim")).scenario
+    b = load_plan(write_scenario(tmp_path, "sim")).scenario
+    assert a == b and len(a.content_hash) == 12
+    p = tmp_path / "push_once_sim.toml"
+    p.write_text(p.read_text().replace("t_s = 1.0", "t_s = 1.5"))
+    assert load_plan(p).scenario.content_hash != a.content_hash
+
+
+# ---- end to end: exactly once ----------------------------------------------------------------------------------
+
+
+def _simulated_states(plan: object, run_s: float) -> list[SatelliteState]:
+    sim = Simulation(plan, keep_messages=True)  # type: ignore[arg-type]
+    try:
+        sim.run(run_s)
+    finally:
+        sim.close()
+    return [m for k, m, _ in sim.messages if k == "emu/sat/sat1/state"]  # type: ignore[misc]
+
+
+def test_can_sensor_under_simulate_applies_the_push_once(tmp_path: Path) -> None:
+    """`simulate` of a scenario with a `can` sensor: the sensor is simulated, feels the push; Δv = J/m."""
+    plan = load_plan(write_scenario(tmp_path, "can"), overrides=Overrides(simulate=True))
+    assert_applied_once(_simulated_states(plan, PUSH_T_S + PUSH_DUR_S + 0.3))
+
+
+def test_can_emulator_applies_the_push_once(tmp_path: Path) -> None:
+    """The sensor on the ATI Net CAN device emulator (real CAN frames over python-can's virtual bus): the emulated
+    transducer feels the push, the ODS does not add it; Δv = J/m."""
+    pytest.importorskip("can")
+    plan = load_plan(write_scenario(tmp_path, "can"), overrides=Overrides(sensor_backend={"ft_1": "can_emulator"}))
+    assert plan.sensor("ft_1").backend == "can_emulator" and plan.controller("robot_1").backend == "sim"
+    assert_applied_once(_simulated_states(plan, PUSH_T_S + PUSH_DUR_S + 0.3))
+
+
+def test_real_can_sensor_push_is_applied_by_the_ods(tmp_path: Path) -> None:
+    """Live on real CAN hardware nothing feels a scripted push: the ODS applies it itself. The ODS alone, fed
+    no measured wrench, gives exactly Δv = J/m (the push is averaged over its steps: exact impulse)."""
+    plan = load_plan(write_scenario(tmp_path, "can")).ods
+    clock = SimClock(0)
+    bus = LocalBus(clock)
+    node = OdsNode(bus, Keys("emu"), plan)
+    states: list[SatelliteState] = []
+    bus.taps.append(lambda k, m, t: states.append(m) if k == "emu/sat/sat1/state" else None)  # type: ignore[arg-type]
+    assert node.control(OdsControlRequest(command="start")).ok
+    period = round(1e9 / plan.loop_hz)
+    for k in range(1, round((PUSH_T_S + PUSH_DUR_S + 0.3) * plan.loop_hz)):
+        clock.advance_to(k * period)
+        node.tick(k * period)
+    dv = velocity_at(states, PUSH_T_S + PUSH_DUR_S + 0.1) - velocity_at(states, PUSH_T_S - 0.1)
+    # CW coupling over 0.4 s changes it by ω·Δv·t ≈ 1e-3 · 0.1 · 0.4 = 4e-5 m/s: 4e-4 relative
+    np.testing.assert_allclose(dv, expected_dv(), atol=1e-3 * np.linalg.norm(expected_dv()))
+
+
+@pytest.mark.live
+def test_live_sim_sensor_applies_the_push_once(tmp_path: Path) -> None:
+    """`orbitemu up` of a scenario with a sim sensor: real processes over Zenoh on loopback; the sensor process
+    feels the push, the ODS process does not add it; Δv = J/m."""
+    from tests.support import running_up, wait_until
+
+    path = write_scenario(tmp_path, "sim")
+    with running_up(str(path)) as (_up, tap, _ep):
+        tap.wait_alive(["ods/ods", "controller/robot_1", "ftsensor/ft_1"])
+        assert tap.start().ok
+
+        def t_scn() -> float:
+            m = tap.last("emu/sat/sat1/state")
+            return m.scenario_time_s if m is not None else -1.0
+
+        wait_until(lambda: t_scn() >= PUSH_T_S + PUSH_DUR_S + 0.2, 60, "past the push")
+        msgs = tap.snapshot()
+    assert_applied_once([m for k, m, _ in msgs if k == "emu/sat/sat1/state"])
