@@ -297,9 +297,13 @@ class RunPlan:
     recorder: RecorderPlan
     dashboard: DashboardPlan
     overrides: Overrides
+    #: blocks that cannot run in this lab ("controller/ID" → why); the ODS runs regardless
+    problems: Mapping[str, str] = field(default_factory=dict)
 
     def controller(self, robot_id: str) -> ControllerPlan:
-        """A controller's plan (KeyError naming the robots that carry a satellite)."""
+        """A controller's plan (KeyError naming the robots that carry a satellite, or what the lab lacks)."""
+        if f"controller/{robot_id}" in self.problems:
+            raise KeyError(self.problems[f"controller/{robot_id}"])
         try:
             return self.controllers[robot_id]
         except KeyError:
@@ -307,12 +311,20 @@ class RunPlan:
                            f"{sorted(self.controllers)})") from None
 
     def sensor(self, sensor_id: str) -> SensorPlan:
-        """A sensor's plan (KeyError naming the sensors that measure a satellite)."""
+        """A sensor's plan (KeyError naming the sensors that measure a satellite, or what the lab lacks)."""
+        if f"ftsensor/{sensor_id}" in self.problems:
+            raise KeyError(self.problems[f"ftsensor/{sensor_id}"])
         try:
             return self.sensors[sensor_id]
         except KeyError:
             raise KeyError(f"unknown sensor {sensor_id!r} (sensors measuring a satellite: "
                            f"{sorted(self.sensors)})") from None
+
+    def require_complete(self) -> RunPlan:
+        """This plan, if every block can run in its lab (ValueError naming what cannot, else)."""
+        if self.problems:
+            raise ValueError("; ".join(f"{k}: {v}" for k, v in sorted(self.problems.items())))
+        return self
 
     def children(self) -> list[tuple[str, str]]:
         """(service, id) of the per-block processes of this run: the ODS, then per satellite its controller and
@@ -457,7 +469,15 @@ def compile_plan(scenario: Scenario, lab: Lab, overrides: Overrides | None = Non
     gravity = (0.0, 0.0, -lab.lab.gravity_mps2)
     controllers: dict[str, ControllerPlan] = {}
     sensors: dict[str, SensorPlan] = {}
+    problems: dict[str, str] = {}
     for sat, s in zip(sats, scenario.satellite, strict=True):
+        if sat.robot and sat.robot not in {r.id for r in lab.robot}:
+            # the ODS runs without the lab; the blocks on this robot cannot (RunPlan.controller/sensor say why)
+            why = f"robot {sat.robot!r} is not in the lab file {lab.lab.name!r} (allowed: {[r.id for r in lab.robot]})"
+            problems[f"controller/{sat.robot}"] = why
+            if sat.sensor:
+                problems[f"ftsensor/{sat.sensor}"] = why
+            continue
         if sat.robot:
             r = scenario.robot_by_id(sat.robot)
             lab_robot = lab.robot_by_id(sat.robot)
@@ -516,7 +536,7 @@ def compile_plan(scenario: Scenario, lab: Lab, overrides: Overrides | None = Non
                                             tuple(s.orientation_xyzw)) for s in scenario.satellite),
         robots=tuple(DashboardRobot(r.id, lab.lab_T_base(r.id), lab.flange_T_com(r.id),
                                     tuple(lab.robot_by_id(r.id).q_seed_rad), _solver_plan(scenario, r.id).gains)
-                     for r in scenario.robot),
+                     for r in scenario.robot if r.id in {x.id for x in lab.robot}),
         sensors=tuple(x.id for x in scenario.sensor),
     )
     restitution = contact.restitution if len(scenario.satellite) > 1 else None
@@ -524,7 +544,7 @@ def compile_plan(scenario: Scenario, lab: Lab, overrides: Overrides | None = Non
         scenario=version, title=scenario.scenario.name, description=scenario.scenario.description,
         duration_s=scenario.scenario.duration_s, lab_name=lab_name, expected_restitution=restitution, ods=ods_plan,
         controllers=controllers, sensors=sensors, recorder=RecorderPlan(version, scenario_path, lab_path),
-        dashboard=dash, overrides=ov,
+        dashboard=dash, overrides=ov, problems=problems,
     )
 
 

@@ -74,7 +74,7 @@ class Simulation:
         self.keys = Keys(self.key_prefix)
         if self.keep_messages:
             self.bus.taps.append(lambda k, m, t: self.messages.append((k, m, t)))
-        plan = self.plan
+        plan = self.plan.require_complete()
         self.sensors = {
             sid: FtSensorNode(self.bus, self.keys, sp, sensor_backend_factory(sp)) for sid, sp in plan.sensors.items()
         }

@@ -136,7 +136,7 @@ class Supervisor:
     def __init__(self, args: argparse.Namespace) -> None:
         self.args = args
         self.scenario_name = args.scenario
-        self.run_plan: RunPlan = load_plan(args.scenario, args.lab, self.overrides(args))
+        self.run_plan: RunPlan = load_plan(args.scenario, args.lab, self.overrides(args)).require_complete()
         self.keys = Keys(args.key_prefix)
         self.port = args.zenoh_port or free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"

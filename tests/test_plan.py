@@ -7,12 +7,14 @@ double count (the ODS adding it *and* a simulated sensor feeling it) gives 2·J/
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from services.interfaces.keys import Keys
+from services.interfaces.lab import LAB_DIR
 from services.interfaces.messages import OdsControlRequest, SatelliteState
 from services.ods.node import OdsNode
 from services.plan import Overrides, load_plan
@@ -52,10 +54,15 @@ backend = "{backend}"
 
 
 def write_scenario(tmp: Path, backend: str) -> Path:
-    """A one-satellite scenario with one push and a sensor of the given backend."""
+    """A one-satellite scenario with one push and a sensor of the given backend, in the default lab with CAN
+    reply timeouts of 0.5 s: the device emulator is a thread of this process, and on a loaded 2-core machine its
+    replies can take longer than the real device's 10 ms (a timeout would fault samples, not double a push)."""
+    lab = tmp / "lab_slow_can.toml"
+    text = (LAB_DIR / "default.toml").read_text()
+    lab.write_text(re.sub(r'(?m)^(can_channel = .*)$', r"\1\ncan_timeout_s = 0.5", text))
     p = tmp / f"push_once_{backend}.toml"
     p.write_text(SCENARIO.format(mass=MASS_KG, t=PUSH_T_S, d=PUSH_DUR_S, fx=PUSH_F[0], fy=PUSH_F[1], fz=PUSH_F[2],
-                                 backend=backend))
+                                 backend=backend).replace('lab = "default"', f'lab = "{lab}"'))
     return p
 
 

@@ -173,6 +173,8 @@ class ControllerNode(Node):
 
     def check_reload(self, plan: RunPlan) -> str:
         """Refuse while the robot moves: tracking a running scenario, or its joints still turning."""
+        if f"controller/{self.ident}" in plan.problems:
+            return plan.problems[f"controller/{self.ident}"]
         rec = self._sat_state.get()
         if self._mode == "tracking" and rec is not None and rec.msg.run_state == "running" and not self.unassigned:
             return f"robot {self.ident} is tracking a running scenario: pause or stop it first"

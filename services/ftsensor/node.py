@@ -272,6 +272,8 @@ class FtSensorNode(Node):
 
     def check_reload(self, plan: RunPlan) -> str:
         """A sensor only measures: it can always switch (it tares again), if its rate stays."""
+        if f"ftsensor/{self.ident}" in plan.problems:
+            return plan.problems[f"ftsensor/{self.ident}"]
         sp = plan.sensors.get(self.ident)
         if sp is not None and sp.rate_hz != self.rate_hz:
             return f"sensor {self.ident}: the new scenario's rate {sp.rate_hz:g} Hz needs a restart"
