@@ -42,7 +42,7 @@ from dashboard import mapping as mp
 from dashboard.estop import EStopLatch
 from services.core.frames import se3
 from services.interfaces import codec
-from services.interfaces.convert import gains_msg, vec
+from services.interfaces.convert import gains_msg, gains_request, vec
 from services.interfaces.keys import Keys
 from services.interfaces.messages import (
     ContactWrench,
@@ -120,6 +120,16 @@ class Options:
 
 def _now_s() -> float:
     return time.time()
+
+
+def _clicked(action: Callable[[str], object], arg: str) -> Callable[[Any], None]:
+    """A click callback running `action(arg)` (its reply text is shown by the action itself; viser's callbacks
+    return None)."""
+
+    def on_click(_event: Any) -> None:
+        action(arg)
+
+    return on_click
 
 
 def _fmt_reply(ok: bool, text: str) -> str:
@@ -212,7 +222,8 @@ class SceneView:
         for s in sats:
             T = layout.lab_T_R * se3(init[s.sat_id].initial_position_m, init[s.sat_id].initial_orientation_xyzw)
             pos, wxyz = mp.viser_pose(T)
-            ghost_pos.append(pos), ghost_wxyz.append(wxyz)
+            ghost_pos.append(pos)
+            ghost_wxyz.append(wxyz)
             frame = sc.add_frame(f"/sat/{s.sat_id}", axes_length=0.12, axes_radius=0.004, position=pos, wxyz=wxyz)
             self.handles.append(frame)
             self.handles.append(sc.add_box(f"/sat/{s.sat_id}/box", color=s.colour, dimensions=s.size_m,
@@ -375,7 +386,7 @@ class Dashboard:
             self._trail_versions: tuple[int, ...] = ()
             self._arrows_shown = False
             self._sent_q: dict[str, list[float]] = {}
-            self._sent_ghosts: tuple = ()  # type: ignore[type-arg]
+            self._sent_ghosts: tuple = ()
             if self.scene is not None:
                 self.scene.remove()
             self.scene = SceneView(self.server, layout, plan)
@@ -433,7 +444,7 @@ class Dashboard:
             self.ods_buttons = {}
             for cmd in ("load", "start", "pause", "resume", "reset", "stop"):
                 b = gui.add_button(cmd.capitalize(), hint=f"ODS: {cmd}")
-                b.on_click(lambda _e, c=cmd: self.ods_command(c))
+                b.on_click(_clicked(self.ods_command, cmd))
                 self.ods_buttons[cmd] = b
             self.ods_reply = gui.add_text("ODS reply", "", disabled=True)
             self.ods_state_md = gui.add_markdown("ODS: —")
@@ -468,7 +479,7 @@ class Dashboard:
                     for field, handle in w.items():
                         handle.on_update(lambda e, rid=rid, f=field: self._on_gain_slider(e, rid, f))
                     read = gui.add_button(f"Read gains ({rid})")
-                    read.on_click(lambda _e, rid=rid: self.read_gains(rid))
+                    read.on_click(_clicked(self.read_gains, rid))
                     self.gain_replies[rid] = gui.add_text(f"Gains reply ({rid})", "", disabled=True)
                     self.gain_widgets[rid] = w
                     self._gain_locks.setdefault(rid, threading.Lock())
@@ -483,7 +494,7 @@ class Dashboard:
                 self.push_dur = gui.add_number("Push duration [s]", 0.5, min=0.0, max=10.0, step=0.1)
                 for cmd, label in (("push", "Push"), ("tare", "Tare"), ("clear_fault", "Clear fault")):
                     b = gui.add_button(label)
-                    b.on_click(lambda _e, c=cmd: self.sensor_command(c))
+                    b.on_click(_clicked(self.sensor_command, cmd))
                 self.sensor_reply = gui.add_text("Sensor reply", "", disabled=True)
         self.plot_handles: dict[str, dict[str, Any]] = {}
         with self.tab_plots:
@@ -497,9 +508,9 @@ class Dashboard:
     def _add_plots(self, sat_id: str) -> dict[str, Any]:
         plots = self.plots[sat_id]
         gui = self.server.gui
-        scales = {"x": {"time": False}}
+        scales: Any = {"x": {"time": False}}  # viser's uPlot TypedDicts (Scale, Series), given as plain dicts
 
-        def series(cols: tuple[str, ...], desired_actual: bool) -> tuple[dict[str, Any], ...]:
+        def series(cols: tuple[str, ...], desired_actual: bool) -> tuple[Any, ...]:
             out: list[dict[str, Any]] = [{"label": "t [s]"}]
             for k, c in enumerate(cols):
                 colour = AXIS_COLOURS[k % 3] if k < 6 else "#495057"
@@ -512,10 +523,11 @@ class Dashboard:
         def empty(n: int) -> tuple[np.ndarray, ...]:
             return tuple(np.zeros(0) for _ in range(n + 1))
 
-        force_series = list(series(mp.FORCE_COLUMNS, False))
+        force_series: list[Any] = list(series(mp.FORCE_COLUMNS, False))
         force_series[4] = {"label": "|F|", "stroke": "#495057", "width": 2.0}
-        err_series = ({"label": "t [s]"}, {"label": mp.ERROR_COLUMNS[0], "stroke": "#c2255c", "width": 1.5},
-                      {"label": mp.ERROR_COLUMNS[1], "stroke": "#5f3dc4", "width": 1.5})
+        err_series: tuple[Any, ...] = (
+            {"label": "t [s]"}, {"label": mp.ERROR_COLUMNS[0], "stroke": "#c2255c", "width": 1.5},
+            {"label": mp.ERROR_COLUMNS[1], "stroke": "#5f3dc4", "width": 1.5})
         return {
             "forces": gui.add_uplot(empty(4), tuple(force_series), title=f"{sat_id}: contact force at COM [N] (R)",
                                     scales=scales, aspect=1.6),
@@ -551,7 +563,7 @@ class Dashboard:
         """Send an ODS control command if the ODS is alive; show and return the reply text."""
         if not self._alive("ods", "ods"):
             text = f"not sent ({command}): ods is not alive"
-            self.ods_reply.value = text
+            self.ods_reply.value = text  # type: ignore[misc]  # viser: setter apart from its getter
             return text
         scenario = str(self.scenario_dd.value) if command == "load" else ""
         if command == "load":
@@ -566,7 +578,7 @@ class Dashboard:
             self.ods_state_md.content = f"ODS: **{rep.state}** · t = {rep.scenario_time_s:.2f} s · {rep.scenario}"
         except QueryError as err:
             text = f"FAILED · {command}: {err}"
-        self.ods_reply.value = text
+        self.ods_reply.value = text  # type: ignore[misc]  # viser: setter apart from its getter
         log.info("ods command", extra={"command": command, "reply": text})
         return text
 
@@ -583,7 +595,7 @@ class Dashboard:
             text = _fmt_reply(res.ok, f"load {name} · {res.message}")
             if res.ok and name != self.scenario_name:
                 self._reload(name)
-        self.ods_reply.value = text
+        self.ods_reply.value = text  # type: ignore[misc]  # viser: setter apart from its getter
         self.refresh_versions()
         self.workers.submit(self._quiet, self._ods_status)
         log.info("load", extra={"scenario": name, "reply": text})
@@ -651,7 +663,7 @@ class Dashboard:
                     f = pending.pop()
                     widget = self.gain_widgets[robot_id][f]
                     value = int(widget.value) if f == "iterations" else float(widget.value)
-                    text = self._gains_query(robot_id, GainsRequest(op="set", **{f: value}))
+                    text = self._gains_query(robot_id, gains_request(f, value))
             finally:
                 lock.release()
         return text
@@ -697,7 +709,7 @@ class Dashboard:
             d = [float(x) for x in self.push_dir.value]
             if command == "push" and not (np.linalg.norm(d) > 0 and all(math.isfinite(x) for x in d)):
                 text = "not sent: the push direction must be a non-zero vector"
-                self.sensor_reply.value = text
+                self.sensor_reply.value = text  # type: ignore[misc]  # viser: setter apart from its getter
                 return text
             req = SensorCommandRequest(command=command, direction=d, magnitude_n=float(self.push_mag.value),
                                        duration_s=float(self.push_dur.value))
@@ -708,7 +720,7 @@ class Dashboard:
                                   + (f" · fault: {rep.fault}" if rep.faulty else ""))
             except QueryError as err:
                 text = f"FAILED · {err}"
-        self.sensor_reply.value = text
+        self.sensor_reply.value = text  # type: ignore[misc]  # viser: setter apart from its getter
         return text
 
     # ---- render loop ------------------------------------------------------------------------------------------

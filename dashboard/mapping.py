@@ -172,13 +172,19 @@ class ArmKinematics:
         pos, rot, scl = [], [], []
         for i in range(6):
             p, r, s = segment_instance(pts[i], pts[i + 1], LINK_RADII_M[i])
-            pos.append(p), rot.append(r), scl.append(s)
+            pos.append(p)
+            rot.append(r)
+            scl.append(s)
         p, r, s = segment_instance(frames[6].translation, frames[7].translation, TOOL_RADIUS_M)
-        pos.append(p), rot.append(r), scl.append(s)
+        pos.append(p)
+        rot.append(r)
+        scl.append(s)
         radius, length = JOINT_HOUSING_M
         for j in range(6):
             _, wxyz = viser_pose(frames[j])  # cylinder axis = joint z axis
-            pos.append(frames[j].translation.copy()), rot.append(wxyz), scl.append(np.array([radius, radius, length]))
+            pos.append(frames[j].translation.copy())
+            rot.append(wxyz)
+            scl.append(np.array([radius, radius, length]))
         return ArmInstances(np.array(pos), np.array(rot), np.array(scl))
 
 
@@ -301,7 +307,10 @@ class PoseHistory:
 
     def clear(self) -> None:
         """Forget everything (scenario reset or reload)."""
-        self._t.clear(), self._p.clear(), self._q.clear(), self._v.clear()
+        self._t.clear()
+        self._p.clear()
+        self._q.clear()
+        self._v.clear()
 
     @property
     def last_t(self) -> float:

@@ -67,7 +67,7 @@ def _load_everywhere(session: Any, keys: Keys, scenario: str, timeout_s: float) 
             parsed = keys.parse_alive(str(r.ok.key_expr))
             if parsed:
                 peers.append(parsed)
-    res = load_everywhere(Queries(), keys, peers, scenario, timeout_s)  # type: ignore[arg-type]
+    res = load_everywhere(Queries(), keys, peers, scenario, timeout_s)
     print(("OK" if res.ok else "FAILED") + f" · {res.message}")
     for rep in res.replies:
         print(f"  {rep.service}/{rep.id}: {rep.scenario}@{rep.scenario_hash}" + (f" ({rep.message})" if rep.message
@@ -116,18 +116,18 @@ def main(argv: list[str] | None = None) -> int:
             if cmd == "gains":
                 if not args.target:
                     raise ValueError("gains needs a robot id")
-                reply = query(session, keys.robot_gains(args.target), _gains_request(args.set), GainsReply,
-                              args.timeout)[0]
-                _print(reply)
-                return 0 if reply.ok else 1
+                greply = query(session, keys.robot_gains(args.target), _gains_request(args.set), GainsReply,
+                               args.timeout)[0]
+                _print(greply)
+                return 0 if greply.ok else 1
             if cmd in ("push", "tare", "clear-fault"):
                 if not args.target:
                     raise ValueError(f"{cmd} needs a sensor id")
-                req = SensorCommandRequest(command=cmd.replace("-", "_"), direction=list(args.direction),
-                                           magnitude_n=args.magnitude, duration_s=args.duration)
-                reply = query(session, keys.ft_command(args.target), req, SensorCommandReply, args.timeout)[0]
-                _print(reply)
-                return 0 if reply.ok else 1
+                sreq = SensorCommandRequest(command=cmd.replace("-", "_"), direction=list(args.direction),
+                                            magnitude_n=args.magnitude, duration_s=args.duration)
+                sreply = query(session, keys.ft_command(args.target), sreq, SensorCommandReply, args.timeout)[0]
+                _print(sreply)
+                return 0 if sreply.ok else 1
             # alive
             for r in session.liveliness().get(keys.alive_all, timeout=args.timeout):
                 if r.ok is not None:

@@ -21,12 +21,11 @@ and the dashboard's Load all go through `compile_plan` (or `load_plan`, which re
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Literal, TypeVar, cast
 
 import msgspec
 import numpy as np
@@ -46,6 +45,7 @@ from services.interfaces.lab import Lab, LabSensor, UrRtde, load_lab, resolve_la
 from services.interfaces.scenario import Scenario, load_scenario, resolve_scenario_path
 from services.ods.engine import SatelliteSpec
 
+T = TypeVar("T")
 RobotBackendKind = Literal["sim", "ur_rtde"]
 SensorBackendKind = Literal["sim", "can", "can_emulator"]
 SolverName = Literal["vfdm", "pinv", "dls", "transpose"]
@@ -361,27 +361,36 @@ def _robot_backend(scenario: Scenario, robot_id: str, ov: Overrides) -> RobotBac
     if ov.simulate:
         return "sim"
     kind = ov.robot_backend.get(robot_id) or scenario.robot_by_id(robot_id).backend
-    return kind  # type: ignore[return-value]  # validated by Overrides / the scenario schema
+    return cast(RobotBackendKind, kind)  # validated by Overrides / the scenario schema
 
 
 def _sensor_backend(scenario: Scenario, sensor_id: str, ov: Overrides) -> SensorBackendKind:
     if ov.simulate:
         return "sim"
     kind = ov.sensor_backend.get(sensor_id) or scenario.sensor_by_id(sensor_id).backend
-    return kind  # type: ignore[return-value]  # validated by Overrides / the scenario schema
+    return cast(SensorBackendKind, kind)  # validated by Overrides / the scenario schema
 
 
-def _or(value: object, default: object) -> object:
+def _or(value: T | None, default: T) -> T:
+    """What the file says, or the core's default when it says nothing."""
     return default if value is None else value
+
+
+def _v3(v: Sequence[float]) -> tuple[float, float, float]:
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
+def _q4(v: Sequence[float]) -> tuple[float, float, float, float]:
+    return (float(v[0]), float(v[1]), float(v[2]), float(v[3]))
 
 
 def _contact_params(scenario: Scenario) -> ContactParams:
     c, d = scenario.contact, ContactParams()
     return ContactParams(
-        stiffness=float(_or(c.stiffness_npm, d.stiffness)),  # type: ignore[arg-type]
-        exponent=float(_or(c.exponent, d.exponent)),  # type: ignore[arg-type]
-        restitution=float(_or(c.restitution, d.restitution)),  # type: ignore[arg-type]
-        max_substep_s=float(_or(c.max_substep_s, d.max_substep_s)),  # type: ignore[arg-type]
+        stiffness=float(_or(c.stiffness_npm, d.stiffness)),
+        exponent=float(_or(c.exponent, d.exponent)),
+        restitution=float(_or(c.restitution, d.restitution)),
+        max_substep_s=float(_or(c.max_substep_s, d.max_substep_s)),
     )
 
 
@@ -390,24 +399,24 @@ def _solver_plan(scenario: Scenario, robot_id: str) -> SolverPlan:
     g, vm = r.gains, r.virtual_model
     dg, dv, dvm = IKGains(), VfdmParams(), VirtualModelParams()
     gains = IKGains(
-        p_translation=_or(g.p_trans, dg.p_translation),  # type: ignore[arg-type]
-        p_rotation=_or(g.p_rot, dg.p_rotation),  # type: ignore[arg-type]
-        d_translation=_or(g.d_trans, dg.d_translation),  # type: ignore[arg-type]
-        d_rotation=_or(g.d_rot, dg.d_rotation),  # type: ignore[arg-type]
-        error_scale=_or(g.error_scale, dg.error_scale),  # type: ignore[arg-type]
-        iterations=_or(g.iterations, dg.iterations),  # type: ignore[arg-type]
+        p_translation=_or(g.p_trans, dg.p_translation),
+        p_rotation=_or(g.p_rot, dg.p_rotation),
+        d_translation=_or(g.d_trans, dg.d_translation),
+        d_rotation=_or(g.d_rot, dg.d_rotation),
+        error_scale=_or(g.error_scale, dg.error_scale),
+        iterations=_or(g.iterations, dg.iterations),
     )
     vfdm = VfdmParams(
-        variant=_or(g.variant, dv.variant),  # type: ignore[arg-type]
+        variant=_or(g.variant, dv.variant),
         internal_dt_s=g.internal_dt_s,
-        velocity_damping=_or(g.velocity_damping, dv.velocity_damping),  # type: ignore[arg-type]
+        velocity_damping=_or(g.velocity_damping, dv.velocity_damping),
         end_effector_frame=(g.control_frame == "tcp"),
         virtual=VirtualModelParams(
-            end_effector_mass_kg=_or(vm.end_effector_mass_kg, dvm.end_effector_mass_kg),  # type: ignore[arg-type]
-            end_effector_inertia_kgm2=_or(vm.end_effector_inertia_kgm2,  # type: ignore[arg-type]
+            end_effector_mass_kg=_or(vm.end_effector_mass_kg, dvm.end_effector_mass_kg),
+            end_effector_inertia_kgm2=_or(vm.end_effector_inertia_kgm2,
                                           dvm.end_effector_inertia_kgm2),
-            link_mass_kg=_or(vm.link_mass_kg, dvm.link_mass_kg),  # type: ignore[arg-type]
-            link_inertia_ratio=_or(vm.link_inertia_scale, dvm.link_inertia_ratio),  # type: ignore[arg-type]
+            link_mass_kg=_or(vm.link_mass_kg, dvm.link_mass_kg),
+            link_inertia_ratio=_or(vm.link_inertia_scale, dvm.link_inertia_ratio),
         ),
     )
     return SolverPlan(r.solver, gains, vfdm)
@@ -416,24 +425,25 @@ def _solver_plan(scenario: Scenario, robot_id: str) -> SolverPlan:
 def _control_params(scenario: Scenario, robot_id: str) -> ControllerParams:
     r = scenario.robot_by_id(robot_id)
     sf, d = r.safety, ControllerParams()
-    lo = tuple(_or(sf.workspace_min_m, d.workspace_min_m))  # type: ignore[call-overload]
-    hi = tuple(_or(sf.workspace_max_m, d.workspace_max_m))  # type: ignore[call-overload]
+    lo = _v3(_or(sf.workspace_min_m, d.workspace_min_m))
+    hi = _v3(_or(sf.workspace_max_m, d.workspace_max_m))
     if any(a >= b for a, b in zip(lo, hi, strict=True)):
         raise ValueError(f"robot {robot_id}: safety.workspace_max_m {hi} must exceed workspace_min_m {lo} in every "
                          "component (one of them is the controller's default)")
     return ControllerParams(
         cycle_s=1.0 / r.rate_hz,
-        stale_timeout_s=float(_or(sf.stale_timeout_s, d.stale_timeout_s)),  # type: ignore[arg-type]
-        workspace_min_m=lo,  # type: ignore[arg-type]
-        workspace_max_m=hi,  # type: ignore[arg-type]
-        feedforward_s=float(_or(sf.feedforward_s, d.feedforward_s)),  # type: ignore[arg-type]
+        stale_timeout_s=float(_or(sf.stale_timeout_s, d.stale_timeout_s)),
+        workspace_min_m=lo,
+        workspace_max_m=hi,
+        feedforward_s=float(_or(sf.feedforward_s, d.feedforward_s)),
     )
 
 
 def _satellite_plans(scenario: Scenario, ov: Overrides) -> tuple[SatellitePlan, ...]:
     out = []
     for s in scenario.satellite:
-        inertia = np.asarray(s.inertia_kgm2, float) if s.inertia_kgm2 else box_inertia(s.mass_kg, s.size_m)
+        inertia = (np.asarray(s.inertia_kgm2, float) if s.inertia_kgm2
+                   else box_inertia(s.mass_kg, np.asarray(s.size_m, float)))
         spec = SatelliteSpec(
             id=s.id, mass_kg=s.mass_kg, inertia_kgm2=np.asarray(inertia, float),
             position_m=np.asarray(s.position_m, float), velocity_mps=np.asarray(s.velocity_mps, float),
@@ -444,7 +454,7 @@ def _satellite_plans(scenario: Scenario, ov: Overrides) -> tuple[SatellitePlan, 
         if s.push:
             felt = bool(s.sensor) and _sensor_backend(scenario, s.sensor, ov) in FEELING_BACKENDS
             applier = "sensor" if felt else "ods"
-        out.append(SatellitePlan(spec, tuple(s.size_m), s.robot, s.sensor, tuple(s.push), applier))
+        out.append(SatellitePlan(spec, _v3(s.size_m), s.robot, s.sensor, tuple(s.push), applier))
     return tuple(out)
 
 
@@ -489,7 +499,7 @@ def compile_plan(scenario: Scenario, lab: Lab, overrides: Overrides | None = Non
                 q_seed_rad=tuple(r.q_seed_rad or lab_robot.q_seed_rad),
                 # a real robot is never teleported: it starts where it is and the controller takes it there
                 start_at_target=r.start_at_target and backend == "sim",
-                initial_position_m=tuple(s.position_m), initial_orientation_xyzw=tuple(s.orientation_xyzw),
+                initial_position_m=_v3(s.position_m), initial_orientation_xyzw=_q4(s.orientation_xyzw),
                 solver=_solver_plan(scenario, sat.robot), control=_control_params(scenario, sat.robot),
             )
         if sat.sensor:
@@ -524,7 +534,7 @@ def compile_plan(scenario: Scenario, lab: Lab, overrides: Overrides | None = Non
                     cutoff_hz=pr.lowpass_hz or None,
                     force_limit_n=pr.overload_force_n,
                     torque_limit_nm=pr.overload_torque_nm,
-                    tare_samples=int(_or(pr.tare_samples, dp.tare_samples)),  # type: ignore[call-overload]
+                    tare_samples=int(_or(pr.tare_samples, dp.tare_samples)),
                 ),
                 deadband_force_n=pr.deadband_force_n, deadband_torque_nm=pr.deadband_torque_nm,
                 pushes=sat.pushes if sat.push_applier == "sensor" else (),
@@ -532,8 +542,8 @@ def compile_plan(scenario: Scenario, lab: Lab, overrides: Overrides | None = Non
             )
     dash = DashboardPlan(
         scenario=version, lab_T_R=lab.lab_T_R(),
-        satellites=tuple(DashboardSatellite(s.id, tuple(s.size_m), s.robot, s.sensor, tuple(s.position_m),
-                                            tuple(s.orientation_xyzw)) for s in scenario.satellite),
+        satellites=tuple(DashboardSatellite(s.id, _v3(s.size_m), s.robot, s.sensor, _v3(s.position_m),
+                                            _q4(s.orientation_xyzw)) for s in scenario.satellite),
         robots=tuple(DashboardRobot(r.id, lab.lab_T_base(r.id), lab.flange_T_com(r.id),
                                     tuple(lab.robot_by_id(r.id).q_seed_rad), _solver_plan(scenario, r.id).gains)
                      for r in scenario.robot if r.id in {x.id for x in lab.robot}),
@@ -568,8 +578,3 @@ def plan_from_texts(scenario_toml: str, lab_toml: str | None, file: str = "<atta
     sc = loads(scenario_toml, Scenario, file=file)
     lab_obj = loads(lab_toml, LabType, file=f"{file} (lab)") if lab_toml is not None else load_lab(lab or sc.lab)
     return compile_plan(sc, lab_obj, name=sc.scenario.name)
-
-
-def with_overrides(plan: RunPlan, **changes: object) -> Overrides:
-    """`plan.overrides` with some fields changed (for entry points that add to what they were given)."""
-    return dataclasses.replace(plan.overrides, **changes)  # type: ignore[arg-type]

@@ -64,9 +64,11 @@ class Simulation:
     messages: list[tuple[str, msgspec.Struct, int]] = field(default_factory=list)
 
     @classmethod
-    def of(cls, scenario: str, lab: str = "", seed: int = 0, **kw: object) -> Simulation:
+    def of(cls, scenario: str, lab: str = "", seed: int = 0, key_prefix: str = "emu",
+           keep_messages: bool = False) -> Simulation:
         """The simulation of a scenario (name or path) in its lab (or `lab`), every block simulated."""
-        return cls(load_plan(scenario, lab, Overrides(simulate=True, seed=seed)), **kw)  # type: ignore[arg-type]
+        return cls(load_plan(scenario, lab, Overrides(simulate=True, seed=seed)), key_prefix=key_prefix,
+                   keep_messages=keep_messages)
 
     def __post_init__(self) -> None:
         self.clock = SimClock(0)

@@ -14,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, cast
 
 import numpy as np
 import pinocchio as pin
@@ -22,7 +22,7 @@ import pinocchio as pin
 from services.controller.ur10e import Ur10eModel
 from services.core.finite import all_finite
 from services.core.ik import IKGains, IKSolver
-from services.core.ik_baselines import BaselineParams, BaselineSolver
+from services.core.ik_baselines import BaselineParams, BaselineSolver, Method
 from services.core.vfdm import VfdmParams, VfdmSolver
 
 Mode = Literal["tracking", "holding"]
@@ -321,7 +321,7 @@ def make_solver(
     if name == "vfdm":
         return VfdmSolver(model.model, model.tcp_frame_id, model.limits, gains, vfdm_params)
     if name in ("pinv", "dls", "transpose"):
-        bp = dataclasses.replace(baseline_params or BaselineParams(), method=name)
+        bp = dataclasses.replace(baseline_params or BaselineParams(), method=cast(Method, name))
         return BaselineSolver(model.model, model.tcp_frame_id, model.limits, gains, bp)
     raise ValueError(f"unknown solver {name!r}; valid: vfdm, pinv, dls, transpose")
 

@@ -9,7 +9,7 @@ carried along for the latency feed-forward in `ControllerCore`. Parameters come 
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import pinocchio as pin
@@ -207,7 +207,7 @@ class ControllerNode(Node):
             return GainsReply(ok=False, gains=gains_msg(self.solver.gains), message="op must be get or set")
         changes = gains_changes(req)
         try:
-            new = self.core.set_gains(**changes)
+            new = self.core.set_gains(None, **changes)
         except (ValueError, TypeError) as err:
             return GainsReply(ok=False, gains=gains_msg(self.solver.gains), message=str(err))
         log.info("gains changed", extra={"robot": self.ident, **{k: v for k, v in changes.items()}})
@@ -226,7 +226,7 @@ class ControllerNode(Node):
             angular_velocity_base=R.dot(vec(st.twist.angular)) if moving else np.zeros(3),
         )
 
-    def wake_sources(self) -> list[Latest[SatelliteState]]:  # type: ignore[override]
+    def wake_sources(self) -> Sequence[Latest[SatelliteState]]:
         """Live: tick as soon as this period's satellite state is in (the slot is the deadline)."""
         return [self._sat_state]
 
@@ -283,7 +283,8 @@ class ControllerNode(Node):
         self._publish(now_ns, meas.q, meas.dq, out, rec.msg if rec else None)
         self.cycle += 1
 
-    def _publish(self, now_ns: int, q: np.ndarray, dq: np.ndarray, out: object, st: SatelliteState | None) -> None:
+    def _publish(self, now_ns: int, q: np.ndarray, dq: np.ndarray, out: ControlOutput,
+                 st: SatelliteState | None) -> None:
         if not (self._pub_state.matching or self._pub_target.matching):
             return  # nobody listens (headless, no recorder): nothing to build
         # TCP pose and twist at the measured joints: the kinematics the solver already computed there this cycle
@@ -301,14 +302,14 @@ class ControllerNode(Node):
                 sat_id=self.sat_id,
                 q=q.tolist(),
                 dq=dq.tolist(),
-                q_cmd=out.q_cmd.tolist(),  # type: ignore[attr-defined]
+                q_cmd=out.q_cmd.tolist(),
                 tcp_base=pose_msg_floats(base_T_tcp),
                 tcp_R=pose_msg_floats(pose_mul(self._R_T_base_f, base_T_tcp)),  # type: ignore[arg-type]
                 tcp_twist_R=twist_msg(R.dot(lin), R.dot(ang)),
-                mode=out.mode,  # type: ignore[attr-defined]
-                hold_reason=out.hold_reason,  # type: ignore[attr-defined]
-                position_error_m=float(out.position_error_m),  # type: ignore[attr-defined]
-                rotation_error_rad=float(out.rotation_error_rad),  # type: ignore[attr-defined]
+                mode=out.mode,
+                hold_reason=out.hold_reason,
+                position_error_m=float(out.position_error_m),
+                rotation_error_rad=float(out.rotation_error_rad),
                 cycle=self.cycle,
                 overruns=self.overruns,
                 target_stamp=st.timestamp if st is not None else None,
@@ -316,7 +317,7 @@ class ControllerNode(Node):
                 backend=type(self.backend).__name__,
             )
         )
-        tracked = out.target_tracked  # type: ignore[attr-defined]
+        tracked = out.target_tracked
         if tracked is not None and self.cycle % TARGET_EVERY == 0:
             v = vec(st.twist.linear) if st is not None else np.zeros(3)
             w = vec(st.twist.angular) if st is not None else np.zeros(3)

@@ -206,7 +206,7 @@ def simulate_tracking(
         rows["rotation_error_rad"].append(float(np.linalg.norm(pin.log3(ref.rotation @ act.rotation.T))))
         rows["limited"].append(out.limited)
     arrays = {k: (v if k in ("mode", "hold_reason") else np.array(v)) for k, v in rows.items()}
-    return TrackingLog(**arrays, protective_stop=robot.read().protective_stop)
+    return TrackingLog(**arrays, protective_stop=robot.read().protective_stop)  # type: ignore[arg-type]  # columns by name
 
 
 def write_log(log: TrackingLog, path: Path) -> None:

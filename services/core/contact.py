@@ -103,8 +103,8 @@ def box_box_contact(a: Box, b: Box) -> Contact | None:
     Ta, Tb = a.world_T_box, b.world_T_box
     ha = tuple((0.5 * np.asarray(a.size_m, dtype=float)).tolist())
     hb = tuple((0.5 * np.asarray(b.size_m, dtype=float)).tolist())
-    hit = _sat(tuple(Ta.rotation.reshape(9).tolist()), tuple(Ta.translation.tolist()), ha,  # type: ignore[arg-type]
-               tuple(Tb.rotation.reshape(9).tolist()), tuple(Tb.translation.tolist()), hb)  # type: ignore[arg-type]
+    hit = _sat(tuple(Ta.rotation.reshape(9).tolist()), tuple(Ta.translation.tolist()), ha,
+               tuple(Tb.rotation.reshape(9).tolist()), tuple(Tb.translation.tolist()), hb)
     if hit is None:
         return None
     return _contact_of(a, b, hit)
@@ -173,7 +173,7 @@ def _sat(Ra: tuple[float, ...], pa: tuple[float, float, float], ha: tuple[float,
             best_depth = overlap
             kind = "face_a" if k < 3 else ("face_b" if k < 6 else "edge")
             ij = (k, -1) if k < 3 else ((-1, k - 3) if k < 6 else divmod(k - 6, 3))
-            best = (overlap, u if dist >= 0.0 else (-u[0], -u[1], -u[2]), kind, ij)  # type: ignore[assignment]
+            best = (overlap, u if dist >= 0.0 else (-u[0], -u[1], -u[2]), kind, ij)
     return best
 
 
@@ -508,9 +508,9 @@ class ContactModel:
             dt_s: interval [s]; 0 evaluates the instantaneous force at t (one sub-step, no impulse).
         """
         return self.step_floats(
-            (tuple(world_T_a.rotation.reshape(9).tolist()), tuple(world_T_a.translation.tolist())),  # type: ignore
+            (tuple(world_T_a.rotation.reshape(9).tolist()), tuple(world_T_a.translation.tolist())),
             (_vec3(twist_a[0]), _vec3(twist_a[1])),
-            (tuple(world_T_b.rotation.reshape(9).tolist()), tuple(world_T_b.translation.tolist())),  # type: ignore
+            (tuple(world_T_b.rotation.reshape(9).tolist()), tuple(world_T_b.translation.tolist())),
             (_vec3(twist_b[0]), _vec3(twist_b[1])),
             dt_s,
         )
@@ -614,9 +614,9 @@ _BROAD_PHASE_MARGIN_M = 1e-9
 
 
 def _vec3(x: object) -> tuple[float, float, float]:
-    if type(x) is tuple and len(x) == 3:  # type: ignore[arg-type]
-        return x  # type: ignore[return-value]
-    return tuple(np.asarray(x, dtype=float).reshape(3).tolist())  # type: ignore[return-value]
+    if type(x) is tuple and len(x) == 3:
+        return x
+    return tuple(np.asarray(x, dtype=float).reshape(3).tolist())
 
 
 def _cross(a: tuple[float, ...], b: tuple[float, ...]) -> tuple[float, float, float]:

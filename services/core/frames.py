@@ -57,7 +57,7 @@ IDENTITY3: Mat3 = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
 
 def pose_of_se3(T: pin.SE3) -> Pose3:
     """SE3 → plain-float pose."""
-    return tuple(T.rotation.reshape(9).tolist()), tuple(T.translation.tolist())  # type: ignore[return-value]
+    return tuple(T.rotation.reshape(9).tolist()), tuple(T.translation.tolist())
 
 
 def se3_of_pose(P: Pose3) -> pin.SE3:
@@ -142,7 +142,7 @@ def quat_rotation(x: float, y: float, z: float, w: float) -> Mat3:
     q = np.array((x, y, z, w))
     n = math.sqrt(q.dot(q))  # = np.linalg.norm(q)
     if n == 0.0:  # numpy's 0/0: NaN, as `se3` gives (never a ZeroDivisionError on a malformed message)
-        return (math.nan,) * 9  # type: ignore[return-value]
+        return (math.nan,) * 9
     x, y, z, w = x / n, y / n, z / n, w / n
     tx, ty, tz = 2.0 * x, 2.0 * y, 2.0 * z
     twx, twy, twz = tx * w, ty * w, tz * w

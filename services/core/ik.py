@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field, replace
+from typing import Any, cast
 
 import numba
 import numpy as np
@@ -115,7 +116,7 @@ def merge_gains(current: IKGains, gains: IKGains | None, changes: dict[str, floa
         raise ValueError(f"unknown gain(s) {sorted(unknown)}; valid: {sorted(valid)}")
     if "iterations" in changes:
         changes = {**changes, "iterations": int(changes["iterations"])}
-    return replace(base, **changes)
+    return replace(base, **cast(dict[str, Any], changes))
 
 
 def pose_error(
@@ -282,7 +283,7 @@ class JointLimiter:
             return None
         q_cmd, v = np.empty(n), np.empty(n)
         limited = _limit_kernel(
-            q_measured, q_raw, self.q_prev, self.dq_prev,  # type: ignore[arg-type]
+            q_measured, q_raw, self.q_prev, self.dq_prev,
             distance_to_go if distance_to_go is not None else q_raw, distance_to_go is not None, float(dt_s),
             self._v_max, self._a_max, self._q_min, self._q_max, float(self.params.resync_threshold_rad), q_cmd, v,
         )

@@ -30,7 +30,7 @@ def _vec3(name: str, value: object) -> Vec3:
         raise ValueError(f"{name}: bad push: must have length 3, got {len(v)}")
     if not all(math.isfinite(x) for x in v):
         raise ValueError(f"{name}: bad push: every number must be finite")
-    return v  # type: ignore[return-value]  # length checked above
+    return v  # length checked above
 
 
 @dataclass(frozen=True)

@@ -122,7 +122,7 @@ class VfdmParams:
         if self.internal_dt_s is None:
             default = PAPER_INTERNAL_DT_S if self.variant == "paper" else ACCUMULATING_INTERNAL_DT_S
             object.__setattr__(self, "internal_dt_s", default)
-        if not self.internal_dt_s > 0.0:
+        if not (self.internal_dt_s is not None and self.internal_dt_s > 0.0):
             raise ValueError(f"VfdmParams.internal_dt_s must be > 0 s, got {self.internal_dt_s!r}")
         if not 0.0 <= self.velocity_damping <= 1.0:
             raise ValueError(f"VfdmParams.velocity_damping must be in [0, 1], got {self.velocity_damping!r}")

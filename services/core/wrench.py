@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import pinocchio as pin
@@ -76,9 +77,9 @@ def gravity_wrench_in_sensor(
         gravity_ref: gravity acceleration in the reference frame [m/s²].
     """
     f, t = gravity_wrench_floats(
-        tuple(np.asarray(ref_R_sensor, dtype=float).reshape(9).tolist()), float(mass_kg),  # type: ignore[arg-type]
-        tuple(np.asarray(com_sensor_m, dtype=float).reshape(3).tolist()),  # type: ignore[arg-type]
-        tuple(np.asarray(gravity_ref, dtype=float).reshape(3).tolist()),  # type: ignore[arg-type]
+        tuple(np.asarray(ref_R_sensor, dtype=float).reshape(9).tolist()), float(mass_kg),
+        tuple(np.asarray(com_sensor_m, dtype=float).reshape(3).tolist()),
+        tuple(np.asarray(gravity_ref, dtype=float).reshape(3).tolist()),
     )
     return np.array(f), np.array(t)
 
@@ -359,7 +360,8 @@ class WrenchProcessor:
         self._detector = OverloadDetector(self.config.force_limit_n, self.config.torque_limit_nm)
         self._cached_for: ProcessorConfig | None = None
 
-    def _constants(self) -> tuple[float, tuple[float, ...], tuple[float, ...], tuple, tuple, float]:  # type: ignore[type-arg]
+    def _constants(self) -> tuple[float, tuple[float, float, float], tuple[float, float, float], tuple[Any, ...],
+                                  tuple[Any, ...], float]:
         """Plain-float copies of the (frozen) configuration, refreshed if `config` is replaced."""
         c = self.config
         if self._cached_for is not c:
@@ -423,7 +425,7 @@ class WrenchProcessor:
         tq = tuple(np.asarray(torque_sensor, dtype=float).reshape(3).tolist())
         fR, tR, faulty, overload, sat = self.process_floats(
             f, tq, t_s, tuple(lab_T_sensor.rotation.reshape(9).tolist()),
-            mat_t(tuple(lab_T_R.rotation.reshape(9).tolist())), faulty, saturated,  # type: ignore[arg-type]
+            mat_t(tuple(lab_T_R.rotation.reshape(9).tolist())), faulty, saturated,
         )
         return ProcessedWrench(np.array(fR), np.array(tR), t_s, self.delay_s, faulty, overload, sat)
 
@@ -466,6 +468,6 @@ class WrenchProcessor:
         if self._filter.cutoff_hz is not None:
             y = self._filter.update(np.array(cf + ct), t_s).tolist()
             cf, ct = (y[0], y[1], y[2]), (y[3], y[4], y[5])
-        f_com, t_com = act_inv_force(sensor_T_com, cf, ct)  # type: ignore[arg-type]
+        f_com, t_com = act_inv_force(sensor_T_com, cf, ct)
         R_R_com = mat_mul(mat_mul(R_R_lab, lab_R_sensor), R_sensor_com)  # type: ignore[arg-type]
         return mat_vec(R_R_com, f_com), mat_vec(R_R_com, t_com), False, overload, sat

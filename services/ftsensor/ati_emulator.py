@@ -17,6 +17,7 @@ import itertools
 import struct
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import can
@@ -143,7 +144,7 @@ class AtiNetCanEmulator:
         """Index last selected with opcode 0x6."""
         return self._selected
 
-    def set_wrench(self, force: np.ndarray, torque: np.ndarray) -> None:
+    def set_wrench(self, force: np.ndarray | Sequence[float], torque: np.ndarray | Sequence[float]) -> None:
         """What the transducer feels: force [N] and torque [N·m] in sensor axes."""
         with self._lock:
             self._wrench_si = np.concatenate([np.asarray(force, float), np.asarray(torque, float)])

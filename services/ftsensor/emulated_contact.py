@@ -83,7 +83,7 @@ class StateContact:
         sizes = (own_size_m, other_size_m) if self.own_is_a else (other_size_m, own_size_m)
         self.model = ContactModel(np.asarray(sizes[0], float), np.asarray(sizes[1], float), params)
         half = (0.5 * np.asarray(sizes[0], float), 0.5 * np.asarray(sizes[1], float))
-        self._half: tuple[Vec3, Vec3] = (tuple(half[0].tolist()), tuple(half[1].tolist()))  # type: ignore[assignment]
+        self._half: tuple[Vec3, Vec3] = (tuple(half[0].tolist()), tuple(half[1].tolist()))
         self._radii = float(np.linalg.norm(half[0]) + np.linalg.norm(half[1]))
         self._lab_src: pin.SE3 | None = None
         self._lab: Pose3 | None = None
@@ -102,7 +102,7 @@ class StateContact:
 
     def offer(
         self, own: list[SatelliteState], other: list[SatelliteState], lab_T_R: pin.SE3
-    ) -> list[tuple[np.ndarray, np.ndarray, float, float, bool]]:
+    ) -> list[tuple[np.ndarray, np.ndarray, float | None, float, bool]]:
         """Take newly received states of both satellites (oldest first) and step the contact once for every
         scenario time present in both, in order; returns (force_lab, torque_lab, start, duration, engaged) of each
         stepped pair, oldest first (a sensor publishes one reading per pair, so no interval is lost).
@@ -115,7 +115,7 @@ class StateContact:
         for st in other:
             self._other[st.scenario_time_s] = st
         common = sorted(t for t in self._own if t in self._other)
-        stepped: list[tuple[np.ndarray, np.ndarray, float, float, bool]] = []
+        stepped: list[tuple[np.ndarray, np.ndarray, float | None, float, bool]] = []
         for t in common:
             if self.step_pair(self._own.pop(t), self._other.pop(t), lab_T_R):
                 stepped.append((self.force_lab, self.torque_lab, self.apply_from_s, self.apply_for_s,
@@ -156,7 +156,7 @@ class StateContact:
             self._lab_src, self._lab = lab_T_R, pose_of_se3(lab_T_R)
         Pa, va, wa = _predicted(self._lab, a, start - t)
         Pb, vb, wb = _predicted(self._lab, b, start - t)
-        cw = self.model.step_floats(Pa, (va, wa), Pb, (vb, wb), duration)  # type: ignore[arg-type]
+        cw = self.model.step_floats(Pa, (va, wa), Pb, (vb, wb), duration)
         f, tq = (cw.force_a, cw.torque_a) if self.own_is_a else (cw.force_b, cw.torque_b)
         self.force_lab, self.torque_lab = np.asarray(f, float), np.asarray(tq, float)
         self.apply_from_s, self.apply_for_s = start, duration

@@ -22,6 +22,7 @@ import math
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, TypeVar
 
 import numpy as np
 import pinocchio as pin
@@ -46,6 +47,7 @@ from services.interfaces.keys import Keys
 from services.interfaces.messages import (
     SENSOR_COMMANDS,
     ContactWrench,
+    Pose,
     RawWrench,
     RobotState,
     SatelliteState,
@@ -60,7 +62,12 @@ from services.reload import serve_plan
 from services.runtime.bus import Bus, Inbox, Latest
 from services.runtime.service import Node
 
+if TYPE_CHECKING:  # python-can is imported only where a CAN backend is made
+    from services.ftsensor.ati_emulator import AtiNetCanEmulator
+    from services.ftsensor.ati_netcan import AtiNetCanDriver
+
 log = logging.getLogger("orbitemu.ftsensor")
+M = TypeVar("M", RobotState, SatelliteState)
 
 #: A robot state older than this cannot be used for gravity compensation or contact [s]. The mockup's
 #: orientation changes slowly (rad/s at most), so half a second of hold costs < 1 % of its weight in
@@ -142,15 +149,16 @@ class CanBackend:
 
     name = "can"
 
-    def __init__(self, driver: object, emulator: object | None = None, physics: SimBackend | None = None) -> None:
+    def __init__(self, driver: AtiNetCanDriver, emulator: AtiNetCanEmulator | None = None,
+                 physics: SimBackend | None = None) -> None:
         self.driver, self.emulator, self.physics = driver, emulator, physics
 
     def read(self, now_s: float, world: SensedWorld | None) -> RawSample:
         """Feed the emulator (if any) with what the sensor feels, then poll the device over CAN."""
         if self.emulator is not None and self.physics is not None and world is not None:
             f, t = self.physics.wrench_felt(now_s, world)
-            self.emulator.set_wrench(f, t)  # type: ignore[attr-defined]
-        r = self.driver.poll()  # type: ignore[attr-defined]
+            self.emulator.set_wrench(f, t)
+        r = self.driver.poll()
         w = np.asarray(r.wrench_sensor, float)
         return RawSample(
             w[:3].copy(), w[3:].copy(), int(r.status), tuple(r.status_names), bool(r.faulty), bool(r.saturated),
@@ -160,7 +168,7 @@ class CanBackend:
     def close(self) -> None:
         """Stop the emulator and release the bus."""
         if self.emulator is not None:
-            self.emulator.stop()  # type: ignore[attr-defined]
+            self.emulator.stop()
         bus = getattr(self.driver, "bus", None)
         if bus is not None:
             bus.shutdown()
@@ -323,7 +331,7 @@ class FtSensorNode(Node):
         return SensorCommandReply(ok=True, message=self.fault or "ok", faulty=bool(self.fault), fault=self.fault)
 
     # ---- the cycle --------------------------------------------------------------------------------------------
-    def _fresh(self, latest: Latest | Inbox, now_ns: int) -> object | None:  # type: ignore[type-arg]
+    def _fresh(self, latest: Latest[M] | Inbox[M], now_ns: int) -> M | None:
         rec = latest.get()
         if rec is None or now_ns - rec.recv_ns > ROBOT_STATE_TIMEOUT_S * 1e9:
             return None
@@ -333,9 +341,9 @@ class FtSensorNode(Node):
         st = self._fresh(self._own_sat, now_ns)
         if st is None:
             return None
-        t = st.scenario_time_s  # type: ignore[attr-defined]
-        if st.run_state == "running":  # type: ignore[attr-defined]
-            t += max(0.0, (now_ns - st.timestamp.to_ns()) * 1e-9)  # type: ignore[attr-defined]
+        t = st.scenario_time_s
+        if st.run_state == "running":
+            t += max(0.0, (now_ns - st.timestamp.to_ns()) * 1e-9)
         return t
 
     def _com_in_lab(self, robot: RobotState | None, lab_T_base: Pose3) -> tuple[Pose3, Vec3, Vec3] | None:
@@ -357,13 +365,13 @@ class FtSensorNode(Node):
         own_robot = self._fresh(self._own_robot, now_ns)
         if own_robot is None:
             return None, None, []
-        lab_T_sensor_actual = pose_mul(pose_mul(self._lab_T_base, _pose_of_msg(own_robot.tcp_base)),  # type: ignore
+        lab_T_sensor_actual = pose_mul(pose_mul(self._lab_T_base, _pose_of_msg(own_robot.tcp_base)),
                                        self._com_T_sensor)
-        own = self._com_in_lab(own_robot, self._lab_T_base)  # type: ignore
+        own = self._com_in_lab(own_robot, self._lab_T_base)
         assert own is not None
         other = None
         for size, rob, lab_T_base in (self._others if self._state_contact is None else ()):
-            o = self._com_in_lab(self._fresh(rob, now_ns), lab_T_base)  # type: ignore
+            o = self._com_in_lab(self._fresh(rob, now_ns), lab_T_base)
             if o is not None:
                 other = (o[0], (o[1], o[2]), size)
                 break
@@ -375,8 +383,8 @@ class FtSensorNode(Node):
                 f_R, t_R = self.pushes.mean_wrench(self._t_scn_prev, t_scn)
                 if np.count_nonzero(f_R[0]) or np.count_nonzero(t_R[0]):  # this slice of the push, for this interval
                     push_tag = (self._t_scn_prev, t_scn - self._t_scn_prev)
-                pf = mat_vec(self._lab_R_R, tuple(f_R[0].tolist()))  # type: ignore[arg-type]
-                pt = mat_vec(self._lab_R_R, tuple(t_R[0].tolist()))  # type: ignore[arg-type]
+                pf = mat_vec(self._lab_R_R, tuple(f_R[0].tolist()))
+                pt = mat_vec(self._lab_R_R, tuple(t_R[0].tolist()))
             if self._t_scn_prev is None or t_scn >= self._t_scn_prev:
                 self._t_scn_prev = t_scn
         contacts: list[tuple[Vec3, Vec3, tuple[float, float] | None]] = []
@@ -384,10 +392,10 @@ class FtSensorNode(Node):
             sc = self._state_contact
             mine = [r.msg for r in self._contact_own.drain()]
             theirs = [r.msg for r in self._contact_other.drain()]
-            stepped = sc.offer(mine, theirs, self.lab_T_R)  # type: ignore[arg-type]
+            stepped = sc.offer(mine, theirs, self.lab_T_R)
             if stepped:
                 self._contact_updated_ns = now_ns
-                contacts = [(_floats3(f), _floats3(t), (start, dur) if engaged else None)
+                contacts = [(_floats3(f), _floats3(t), (start, dur) if engaged and start is not None else None)
                             for f, t, start, dur, engaged in stepped]
             elif now_ns - self._contact_updated_ns > CONTACT_HOLD_TIMEOUT_S * 1e9:
                 sc.clear()  # no new state pair for long: never hold a contact force on old information
@@ -480,7 +488,8 @@ class FtSensorNode(Node):
                     force=Vector3(force_R[0], force_R[1], force_R[2]),
                     torque=Vector3(torque_R[0], torque_R[1], torque_R[2])),
                 faulty=bool(fault), fault=fault, source_stamp=stamp,
-                **({} if tag is None or fault else {"apply_from_s": tag[0], "apply_for_s": tag[1]}),
+                apply_from_s=None if tag is None or fault else tag[0],
+                apply_for_s=0.0 if tag is None or fault else tag[1],
             )
         )
 
@@ -500,16 +509,16 @@ _ZERO3 = Vector3(0.0, 0.0, 0.0)
 _BIG = sys.float_info.max
 
 
-def _pose_of_msg(pose: object) -> Pose3:
+def _pose_of_msg(pose: Pose) -> Pose3:
     """Pose message → plain-float pose (quaternion normalised, as `convert.pose_se3`)."""
-    o, p = pose.orientation, pose.position  # type: ignore[attr-defined]
+    o, p = pose.orientation, pose.position
     return quat_rotation(o.x, o.y, o.z, o.w), (p.x, p.y, p.z)
 
 
 def _floats3(x: object) -> Vec3:
     if type(x) is tuple:
-        return x  # type: ignore[return-value]
-    return tuple(np.asarray(x, dtype=float).reshape(3).tolist())  # type: ignore[return-value]
+        return x
+    return tuple(np.asarray(x, dtype=float).reshape(3).tolist())
 
 
 def _vector3(v: Vec3, finite: bool) -> Vector3:

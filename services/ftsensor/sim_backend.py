@@ -96,7 +96,7 @@ class SimSensor:
         self._contact_models: dict[tuple[float, ...], ContactModel] = {}
         self._models_by_size: dict[tuple[float, ...], ContactModel] = {}
         self._last_now_s: float | None = None
-        self._consts: tuple | None = None  # type: ignore[type-arg]
+        self._consts: tuple | None = None
 
     def add_push(self, push: Push) -> None:
         """Schedule a push (e.g. from a scenario at run time)."""
@@ -158,7 +158,7 @@ class SimSensor:
                        tuple(np.asarray(other.size_m, dtype=float).reshape(3).tolist()))
         force, torque, f_ext, t_ext, cw = self.read_floats(
             now_s, _pose(lab_T_sensor), _pose(sensor_T_com), (_v3(own_twist_lab[0]), _v3(own_twist_lab[1])),
-            other_f, tuple(lab_T_R.rotation.reshape(9).tolist()),  # type: ignore[arg-type]
+            other_f, tuple(lab_T_R.rotation.reshape(9).tolist()),
         )
         return SimSensorReading(np.array(force), np.array(torque), np.array(f_ext), np.array(t_ext), cw)
 
@@ -199,14 +199,14 @@ class SimSensor:
                 pf = tuple(np.asarray(push.force_n, dtype=float).reshape(3).tolist())
                 pt = tuple(np.asarray(push.torque_nm, dtype=float).reshape(3).tolist())
                 if push.frame == "R":  # "lab": already in lab axes
-                    pf, pt = mat_vec(lab_R_R, pf), mat_vec(lab_R_R, pt)  # type: ignore[arg-type]
+                    pf, pt = mat_vec(lab_R_R, pf), mat_vec(lab_R_R, pt)
                 fx, fy, fz, tx, ty, tz = fx + pf[0], fy + pf[1], fz + pf[2], tx + pt[0], ty + pt[1], tz + pt[2]
 
         # external wrench at the COM in lab axes → sensor axes about the sensor origin
         Rs = lab_T_sensor[0]
         c = sensor_T_com[1]
         f_s, t_s = act_force((mat_t(Rs), c), (fx, fy, fz), (tx, ty, tz))
-        w_f, w_t = gravity_wrench_floats(Rs, p.mass_kg, c, grav)  # type: ignore[arg-type]
+        w_f, w_t = gravity_wrench_floats(Rs, p.mass_kg, c, grav)
         force = ((f_s[0] + w_f[0]) + bias_f[0], (f_s[1] + w_f[1]) + bias_f[1], (f_s[2] + w_f[2]) + bias_f[2])
         torque = ((t_s[0] + w_t[0]) + bias_t[0], (t_s[1] + w_t[1]) + bias_t[1], (t_s[2] + w_t[2]) + bias_t[2])
         if p.force_noise_std_n > 0.0:
@@ -232,8 +232,8 @@ class SimSensor:
 
 
 def _pose(T: pin.SE3) -> Pose3:
-    return tuple(T.rotation.reshape(9).tolist()), tuple(T.translation.tolist())  # type: ignore[return-value]
+    return tuple(T.rotation.reshape(9).tolist()), tuple(T.translation.tolist())
 
 
 def _v3(x: object) -> Vec3:
-    return tuple(np.asarray(x, dtype=float).reshape(3).tolist())  # type: ignore[return-value]
+    return tuple(np.asarray(x, dtype=float).reshape(3).tolist())

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
+import msgspec
 import numpy as np
 import pinocchio as pin
 
@@ -18,11 +21,11 @@ def vec(v: Vector3) -> np.ndarray:
 def pose_msg(T: pin.SE3) -> Pose:
     """SE3 → Pose (quaternion xyzw, w ≥ 0)."""
     x, y, z = T.translation.tolist()
-    qx, qy, qz, qw = quat_of_rotation(tuple(T.rotation.reshape(9).tolist()))  # type: ignore[arg-type]
+    qx, qy, qz, qw = quat_of_rotation(tuple(T.rotation.reshape(9).tolist()))
     return Pose(position=Vector3(x, y, z), orientation=Quaternion(qx, qy, qz, qw))
 
 
-def pose_msg_xyzw(position: np.ndarray, orientation_xyzw: np.ndarray) -> Pose:
+def pose_msg_xyzw(position: np.ndarray | Sequence[float], orientation_xyzw: np.ndarray | Sequence[float]) -> Pose:
     """`pose_msg(se3(position, orientation_xyzw))` without building the SE3 (same numbers, bit for bit)."""
     x, y, z = _floats(position)
     qx, qy, qz, qw = quat_of_rotation(quat_rotation(*_floats(orientation_xyzw)))
@@ -38,7 +41,7 @@ def pose_se3(pose: Pose) -> pin.SE3:
 
 def _floats(v: object) -> list[float]:
     if type(v) is np.ndarray and v.dtype == np.float64:
-        return v.tolist()  # type: ignore[no-any-return]
+        return v.tolist()
     return [float(x) for x in v]  # type: ignore[attr-defined]
 
 
@@ -81,6 +84,13 @@ def gains_msg(g: IKGains) -> Gains:
     )
 
 
-def gains_changes(req: GainsRequest) -> dict[str, float | int]:
+def gains_changes(req: GainsRequest) -> dict[str, float]:
     """The gains a `set` request changes, by the core's field names (`IKGains`)."""
     return {core: getattr(req, wire) for wire, core in GAIN_FIELDS.items() if getattr(req, wire) is not None}
+
+
+def gains_request(field: str, value: float) -> GainsRequest:
+    """A `set` request changing one gain (wire name, see `GAIN_FIELDS`)."""
+    if field not in GAIN_FIELDS:
+        raise ValueError(f"unknown gain {field!r} (allowed: {', '.join(GAIN_FIELDS)})")
+    return msgspec.convert({"op": "set", field: value}, GainsRequest)

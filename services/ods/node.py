@@ -18,7 +18,7 @@ node's `loader` (the same lab and overrides it was started with).
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -228,7 +228,7 @@ class OdsNode(Node):
         self._torque[:] = 0.0
 
     # ---- the cycle ------------------------------------------------------------------------------------------
-    def wake_sources(self) -> list[Inbox[ContactWrench]]:  # type: ignore[override]
+    def wake_sources(self) -> Sequence[Inbox[ContactWrench]]:
         """Live: tick as soon as every sensor's reading of this period is in (the slot is the deadline)."""
         return list(self._inboxes.values())
 

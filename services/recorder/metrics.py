@@ -273,9 +273,9 @@ class RunMetrics:
             out[f"collision{k}.peak_force_n"] = c.peak_force_n
             out[f"collision{k}.restitution"] = math.nan if c.restitution is None else c.restitution
         for robot in sorted({h.robot_id for h in self.holds}):
-            mine = [h for h in self.holds if h.robot_id == robot]
-            out[f"{robot}.holds"] = float(len(mine))
-            out[f"{robot}.hold_time_s"] = sum(h.t_end_s - h.t_start_s for h in mine)
+            robot_holds = [h for h in self.holds if h.robot_id == robot]
+            out[f"{robot}.holds"] = float(len(robot_holds))
+            out[f"{robot}.hold_time_s"] = sum(h.t_end_s - h.t_start_s for h in robot_holds)
         for lm in self.loops:
             out[f"{lm.key}.overruns"] = float(lm.overruns)
         for robot, lat in self.robot_latency.items():
@@ -681,8 +681,8 @@ def compute_metrics(
         out.impacts += detect_impacts(sat_id, w, threshold_n=impact_threshold_n)
     out.impacts.sort(key=lambda i: (i.t_start_s, i.sat_id))
     out.collisions = pair_collisions(out.impacts, inputs.satellites, inputs.expected_restitution, margin_s)
-    for key, s in sorted(inputs.statuses.items()):
-        lm = loop_metrics(key, s)
+    for key, status in sorted(inputs.statuses.items()):
+        lm = loop_metrics(key, status)
         if lm.cycles:  # a status without a live loop behind it (a simulated run's services) has nothing to say
             out.loops.append(lm)
     for key, d in sorted(inputs.stamp_delays_s.items()):

@@ -58,7 +58,7 @@ def is_complete(path: str | Path) -> bool:
 class _Offset:
     """A file wrapper counting how far the reader got (to report where the readable part ends)."""
 
-    def __init__(self, f):  # type: ignore[no-untyped-def]
+    def __init__(self, f):
         self._f = f
 
     def read(self, n: int = -1) -> bytes:

@@ -226,10 +226,11 @@ def print_table(flat: dict[str, float], comparison: dict[str, tuple[float, float
         c = comparison.get(k)
         sim = "" if c is None else f"{c[1]:14.6g}{'' if c[2] else '  DIFFERS'}"
         print(f"{k:<{width}}  {v:14.6g}  {sim}")
-    for c in res.collisions:
-        e = "n/a" if c.restitution is None else f"{c.restitution:.3f}"
-        exp = "" if c.expected_restitution is None else f" (scenario {c.expected_restitution:.3f})"
-        print(f"collision {c.sat_a}–{c.sat_b} at {c.t_start_s:.3f}–{c.t_end_s:.3f} s: peak {c.peak_force_n:.3f} N, "
+    for col in res.collisions:
+        e = "n/a" if col.restitution is None else f"{col.restitution:.3f}"
+        exp = "" if col.expected_restitution is None else f" (scenario {col.expected_restitution:.3f})"
+        print(f"collision {col.sat_a}–{col.sat_b} at {col.t_start_s:.3f}–{col.t_end_s:.3f} s: "
+              f"peak {col.peak_force_n:.3f} N, "
               f"restitution {e}{exp}")
     for h in res.holds:
         print(f"hold {h.robot_id} {h.t_start_s:.3f}–{h.t_end_s:.3f} s: {h.reason}")

@@ -31,7 +31,7 @@ from collections.abc import Mapping
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any
+from typing import IO, Any, cast
 
 import msgspec
 from mcap.writer import CompressionType, Writer
@@ -278,9 +278,9 @@ class RecordingWriter:
         self.parts.append(p)
         for name, (media, data) in self.attachments.items():
             self._writer.add_attachment(self._attach_time_ns, self._attach_time_ns, name, media, data)
-        for name, data in self._metadata.items():
-            rec = dict(data, part=str(len(self.parts) - 1)) if name == RECORDING_METADATA else data
-            self._writer.add_metadata(name, rec)
+        for name, fields in self._metadata.items():
+            meta = dict(fields, part=str(len(self.parts) - 1)) if name == RECORDING_METADATA else fields
+            self._writer.add_metadata(name, meta)
         self._file.flush()
 
     def _close_part(self) -> None:
@@ -361,7 +361,8 @@ class RecordingWriter:
         part: _SatPose | _RobotPose | None = None
         if self.frame_transforms and typ in (m.SatelliteState, m.RobotState):
             try:  # one partial decode gives both the stamp and the pose
-                part = codec.decode(payload, _SatPose if typ is m.SatelliteState else _RobotPose)
+                part = cast(_SatPose | _RobotPose, codec.decode(payload, _SatPose if typ is m.SatelliteState
+                                                                else _RobotPose))
             except (msgspec.DecodeError, msgspec.ValidationError):
                 part = None
         pub = publish_time_ns

@@ -189,7 +189,7 @@ class LocalPublisher:
 
     def __init__(self, bus: LocalBus, key: str) -> None:
         self._bus, self.key = bus, key
-        self._holders: list[Latest | Inbox] | None = None  # type: ignore[type-arg]
+        self._holders: list[Latest | Inbox] | None = None
         self._generation = -1
 
     @property
@@ -242,17 +242,17 @@ class LocalBus:
 
     def __init__(self, clock: Clock) -> None:
         self.clock = clock
-        self._subs: list[tuple[str, Latest | Inbox]] = []  # type: ignore[type-arg]
-        self._handlers: dict[str, tuple[type, Callable]] = {}  # type: ignore[type-arg]
+        self._subs: list[tuple[str, Latest | Inbox]] = []
+        self._handlers: dict[str, tuple[type, Callable]] = {}
         self.taps: list[Callable[[str, msgspec.Struct, int], None]] = []
-        self._match_cache: dict[str, list[Latest | Inbox]] = {}  # type: ignore[type-arg]
+        self._match_cache: dict[str, list[Latest | Inbox]] = {}
         self._generation = 0  # bumped on every new subscription (publishers re-match then)
 
     def publisher(self, key: str) -> LocalPublisher:
         """A publisher on a concrete key."""
         return LocalPublisher(self, key)
 
-    def _add(self, key: str, holder: Latest | Inbox) -> None:  # type: ignore[type-arg]
+    def _add(self, key: str, holder: Latest | Inbox) -> None:
         self._subs.append((key, holder))
         self._match_cache.clear()
         self._generation += 1
@@ -269,7 +269,7 @@ class LocalBus:
         self._add(key, h)
         return h
 
-    def _holders_for(self, key: str) -> list[Latest | Inbox]:  # type: ignore[type-arg]
+    def _holders_for(self, key: str) -> list[Latest | Inbox]:
         holders = self._match_cache.get(key)
         if holders is None:
             holders = [h for pat, h in self._subs if key_matches(pat, key)]

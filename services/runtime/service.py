@@ -18,7 +18,7 @@ import sys
 import threading
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -124,7 +124,7 @@ class Node(ABC):
     def tick(self, now_ns: int) -> None:
         """One cycle at bus-clock time `now_ns`."""
 
-    def wake_sources(self) -> list[Latest | Inbox]:  # type: ignore[type-arg]
+    def wake_sources(self) -> Sequence[Latest[Any] | Inbox[Any]]:
         """Subscriptions whose deliveries may start this period's tick early (live, event-driven); [] = none."""
         return []
 
@@ -141,12 +141,12 @@ class Node(ABC):
         """Release hardware, hold robots; called once on shutdown."""
 
 
-def arrived_this_period(rec: Received | None, period_start_ns: int, rate_hz: float) -> bool:  # type: ignore[type-arg]
+def arrived_this_period(rec: Received | None, period_start_ns: int, rate_hz: float) -> bool:
     """True if the message in `rec` was stamped in the current period (its `timestamp` ≥ the period's wall-clock
     start, less a quarter period for the clock offset between two synchronised lab machines)."""
     if rec is None:
         return False
-    return rec.msg.timestamp.to_ns() >= period_start_ns - round(0.25e9 / rate_hz)  # type: ignore[attr-defined]
+    return rec.msg.timestamp.to_ns() >= period_start_ns - round(0.25e9 / rate_hz)
 
 
 class StatusPublisher:

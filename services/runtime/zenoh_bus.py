@@ -13,7 +13,7 @@ import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import msgspec
 import zenoh
@@ -105,7 +105,8 @@ class ZenohPublisher:
 
         # Zenoh tells a publisher whether any subscriber matches its key: nothing is encoded for nobody.
         self._listener = self._pub.declare_matching_listener(self._on_matching)
-        self._matching = bool(self._pub.matching_status.matching)
+        # (zenoh's stub types matching_status as bool; at runtime it is a MatchingStatus)
+        self._matching = bool(self._pub.matching_status.matching)  # type: ignore[attr-defined]
         self.skipped = 0
 
     def _on_matching(self, status: zenoh.MatchingStatus) -> None:
@@ -146,7 +147,7 @@ class ZenohBus:
         self.keys = keys
         self.session = zenoh.open(make_config(opts))
         self._decl: list[object] = []
-        self._queryables: list[tuple[object, type, Callable]] = []  # type: ignore[type-arg]
+        self._queryables: list[tuple[object, type, Callable]] = []
         self._alive: set[tuple[str, str]] = set()
         self._alive_lock = threading.Lock()
         self.alive_events: list[tuple[int, str, str, bool]] = []
@@ -197,7 +198,7 @@ class ZenohBus:
         self._decl.append(pub)
         return pub
 
-    def _subscribe(self, key: str, holder: Latest | Inbox) -> None:  # type: ignore[type-arg]
+    def _subscribe(self, key: str, holder: Latest | Inbox) -> None:
         clock = self.clock
 
         def on_sample(sample: zenoh.Sample) -> None:
@@ -240,7 +241,7 @@ class ZenohBus:
                 served += 1
                 try:
                     payload = query.payload.to_bytes() if query.payload is not None else b"{}"
-                    req = codec.decode(payload or b"{}", req_type)
+                    req: Any = codec.decode(payload or b"{}", req_type)
                 except (msgspec.DecodeError, msgspec.ValidationError) as err:
                     query.reply_err(json.dumps({"ok": False, "message": f"malformed request: {err}"}).encode())
                     query.drop()
@@ -279,7 +280,7 @@ def query(session: zenoh.Session, key: str, req: msgspec.Struct, reply_type: typ
     for r in session.get(key, payload=codec.encode(req), timeout=timeout_s):
         if r.ok is not None:
             out.append(codec.decode(r.ok.payload.to_bytes(), reply_type))
-        else:
+        elif r.err is not None:
             errors.append(r.err.payload.to_bytes().decode(errors="replace"))
     if errors and not out:
         raise QueryError(f"{key}: {'; '.join(errors)}")

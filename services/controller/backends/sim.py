@@ -214,7 +214,7 @@ _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
 
 
 @_jit
-def _check_setpoints(qs, q_prev, v_prev, period, v_max, tol, a_lim, v, a):  # type: ignore[no-untyped-def]
+def _check_setpoints(qs, q_prev, v_prev, period, v_max, tol, a_lim, v, a):
     """Set-point speed and acceleration per joint into `v`, `a`; the first joint over a limit, or −1."""
     first = -1
     for i in range(qs.shape[0]):
@@ -226,7 +226,7 @@ def _check_setpoints(qs, q_prev, v_prev, period, v_max, tol, a_lim, v, a):  # ty
 
 
 @_jit
-def _servo_steps(q, dq, qf, q_set, v_max, n, h, alpha, gain, a_h, enforce, smooth):  # type: ignore[no-untyped-def]
+def _servo_steps(q, dq, qf, q_set, v_max, n, h, alpha, gain, a_h, enforce, smooth):
     """`n` servo sub-steps of length `h` in place, per joint, the elementwise operations of the array form in
     the same order:  q_f += (q_set − q_f)·α;  v = gain·(q_f − q);  v = clip(v, −v_max, v_max);
     v = clip(v, dq − a_max·h, dq + a_max·h);  dq = v;  q = q + v·h
