@@ -6,7 +6,7 @@ Figs. 6/8–11, and a health row per service. What it sends: ODS scenario comman
 gains, operator pushes and tares — each only when its target service is alive, with the reply (or the
 timeout) shown next to the control.
 
-Threads (STYLE: callbacks never block, they hand data over):
+Threads (callbacks never block, they hand data over):
 * high-rate streams (robot states, ODS states, wrenches, raw readings) land in per-key Rust-side rings
   (`Sampler`, no Python callback per sample); low-rate ones (status, e-stop) decode in their callback into a
   bounded inbox or latest-value holder;

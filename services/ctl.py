@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     opts = options_from_args(args, ZenohOptions(listen=("tcp/127.0.0.1:0",)))
     try:
         with zenoh.open(make_config(opts)) as session:
-            time.sleep(0.3)  # let the links come up and the remote declarations arrive (STACK_NOTES)
+            time.sleep(0.3)  # let the links come up and the remote declarations arrive (docs/stack_facts.md)
             cmd = args.command
             if cmd == "load" and args.target:
                 return _load_everywhere(session, keys, args.target, args.timeout)

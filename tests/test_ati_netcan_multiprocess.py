@@ -1,5 +1,5 @@
 """Driver and emulator in two processes over python-can's `udp_multicast`, inside a loopback-only network
-namespace this test creates (STACK_NOTES: udp_multicast otherwise sends through the default route, off the
+namespace this test creates (docs/stack_facts.md: udp_multicast otherwise sends through the default route, off the
 machine). Skipped, with the reason, when msgpack (udp_multicast's dependency) is missing or namespaces cannot be
 made."""
 

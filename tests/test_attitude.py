@@ -41,7 +41,7 @@ def _run(prop: AttitudePropagator, n_steps: int, torque_body: np.ndarray | None 
 
 
 def test_box_inertia_4u_cubesat() -> None:
-    """Truth: PHYSICS_NOTES (1 kg, 0.2 × 0.2 × 0.1 m → 4.1667e-3, 4.1667e-3, 6.6667e-3 kg·m²)."""
+    """Truth: docs/physics.md (1 kg, 0.2 × 0.2 × 0.1 m → 4.1667e-3, 4.1667e-3, 6.6667e-3 kg·m²)."""
     np.testing.assert_allclose(box_inertia(1.0, [0.2, 0.2, 0.1]), [0.05 / 12, 0.05 / 12, 0.08 / 12], rtol=1e-15)
     with pytest.raises(ValueError, match="mass_kg"):
         box_inertia(-1.0, [0.1, 0.1, 0.1])
@@ -73,7 +73,7 @@ def test_gravity_gradient_torque_is_eqs_4_to_6() -> None:
 
 
 def test_rate_conversions_round_trip_and_rest_in_R() -> None:
-    """Truth: ω = ω_rel + Ω·(ℂ₃₁, ℂ₃₂, ℂ₃₃) (PHYSICS_NOTES); at rest in R the inertial rate is Ω ĥ."""
+    """Truth: ω = ω_rel + Ω·(ℂ₃₁, ℂ₃₂, ℂ₃₃) (docs/physics.md); at rest in R the inertial rate is Ω ĥ."""
     rng = np.random.default_rng(RNG_SEED)
     q = _random_quaternions(rng, 4)
     w_rel = rng.normal(size=(4, 3))
@@ -147,7 +147,7 @@ def test_torque_free_conserves_energy_and_inertial_momentum() -> None:
 
 
 def test_gravity_gradient_conserves_jacobi_integral() -> None:
-    """Truth: E = ½ω_relᵀIω_rel + (3/2)Ω² r̂ᵀIr̂ − ½Ω² ĥᵀIĥ is an integral of eqs. (4)–(7) (PHYSICS_NOTES).
+    """Truth: E = ½ω_relᵀIω_rel + (3/2)Ω² r̂ᵀIr̂ − ½Ω² ĥᵀIĥ is an integral of eqs. (4)–(7) (docs/physics.md).
 
     One orbit, 2 s steps, ω_rel ≈ 5Ω: RK4's truncation is (|ω| dt)⁴ ≈ 1e-9 per unit time scale, so we ask
     |ΔE| ≤ 1e-9 of the kinetic scale and check it shrinks ≥ 10× when dt halves (4th order → 16×), i.e. the
@@ -176,7 +176,7 @@ def test_gravity_gradient_conserves_jacobi_integral() -> None:
 
 
 def test_small_angle_pitch_libration_frequency() -> None:
-    """Truth: linearised pitch libration ω_p = Ω√(3(I_y−I_x)/I_z) (PHYSICS_NOTES), within 0.1 %.
+    """Truth: linearised pitch libration ω_p = Ω√(3(I_y−I_x)/I_z) (docs/physics.md), within 0.1 %.
 
     1 mrad pitch (nonlinear shift ~θ²/16 ≈ 1e-7), 5 libration periods at 2 s steps; the period is fitted
     from linearly interpolated zero crossings of the pitch angle 2·atan2(q_z, q_w).
@@ -217,7 +217,7 @@ def test_body_at_rest_in_R_with_largest_inertia_on_normal_stays_at_rest(yaw_deg:
 
 
 def test_quarter_orbit_pitch_stays_when_at_rest_in_R() -> None:
-    """Truth: PHYSICS_NOTES — a pitch-neutral 4U box at 10° pitch, at rest in R, still shows 10° after T/4.
+    """Truth: docs/physics.md — a pitch-neutral 4U box at 10° pitch, at rest in R, still shows 10° after T/4.
 
     Eq. (7) read literally (quaternion driven by the inertial ω) shows 100° instead: checked here too.
     """

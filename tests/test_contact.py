@@ -132,7 +132,7 @@ REFERENCE_PAIRS = [(0.1665, 0.9), (0.6348, 0.7), (1.4328, 0.5), (3.0871, 0.3), (
 
 @pytest.mark.parametrize(("u0", "e"), REFERENCE_PAIRS)
 def test_chi_solver_reference_pairs(u0: float, e: float) -> None:
-    """Truth: PHYSICS_NOTES reference pairs (χ·v_in → e) of the exact Hunt–Crossley restitution relation."""
+    """Truth: docs/physics.md reference pairs (χ·v_in → e) of the exact Hunt–Crossley restitution relation."""
     assert hunt_crossley_u0(e) == pytest.approx(u0, rel=5e-4)
     assert restitution_from_u0(u0) == pytest.approx(e, abs=5e-5)
     u = hunt_crossley_u0(e)
@@ -140,7 +140,7 @@ def test_chi_solver_reference_pairs(u0: float, e: float) -> None:
 
 
 def test_lankarani_nikravesh_is_wrong_at_low_restitution() -> None:
-    """Truth: PHYSICS_NOTES — asked for e = 0.1, Lankarani–Nikravesh's χ gives e ≈ 0.665 in the exact
+    """Truth: docs/physics.md — asked for e = 0.1, Lankarani–Nikravesh's χ gives e ≈ 0.665 in the exact
     relation."""
     v = 0.1
     chi = lankarani_nikravesh_chi(0.1, v)
@@ -210,7 +210,7 @@ def test_no_force_at_separation_and_momentum_equals_impulse() -> None:
     forces_b = np.array([r[0].force_b[0] for r in rec])
     assert np.all(forces_b >= 0.0)
     peak = forces_b.max()
-    assert 1.0 < peak < 5.0  # ~2 N for the sponge at 0.1 m/s (PHYSICS_NOTES)
+    assert 1.0 < peak < 5.0  # ~2 N for the sponge at 0.1 m/s (docs/physics.md)
     in_contact = np.nonzero(forces_b > 0.0)[0]
     last = in_contact[-1]
     assert forces_b[last] < 0.02 * peak  # the force fades to zero as the boxes separate

@@ -29,7 +29,7 @@ def _augmented_generator(omega: float) -> np.ndarray:
 
 
 def test_mean_motion_800km() -> None:
-    """Truth: PHYSICS_NOTES (Ω = 1.038128881280236e-3 rad/s, period 6052.413549 s at 800 km)."""
+    """Truth: docs/physics.md (Ω = 1.038128881280236e-3 rad/s, period 6052.413549 s at 800 km)."""
     assert OMEGA == pytest.approx(1.038128881280236e-3, rel=1e-14)
     assert PERIOD == pytest.approx(6052.413549, abs=1e-6)
 
@@ -107,7 +107,7 @@ def test_drift_free_orbit_closes_after_one_period() -> None:
 
 
 def test_jacobi_integral_is_constant() -> None:
-    """Truth: ẋ²+ẏ²+ż²−3Ω²x²+Ω²z² is an integral of force-free eqs. (1)–(3) (PHYSICS_NOTES)."""
+    """Truth: ẋ²+ẏ²+ż²−3Ω²x²+Ω²z² is an integral of force-free eqs. (1)–(3) (docs/physics.md)."""
     s = np.array([[1.0, -0.5, 0.7, 0.01, 0.003, -0.02]])
     prop = CWPropagator(OMEGA, 7.3)
     j0 = jacobi_integral(s, OMEGA)[0]

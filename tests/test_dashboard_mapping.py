@@ -48,7 +48,7 @@ def random_se3() -> pin.SE3:
 
 
 def test_viser_pose_is_wxyz_of_the_same_rotation() -> None:
-    """Truth: pinocchio's scalar constructor `pin.Quaternion(w, x, y, z)` is w-first (STACK_NOTES)."""
+    """Truth: pinocchio's scalar constructor `pin.Quaternion(w, x, y, z)` is w-first (docs/stack_facts.md)."""
     for _ in range(20):
         T = random_se3()
         p, wxyz = mp.viser_pose(T)

@@ -245,7 +245,7 @@ def test_zenoh_publisher_skips_encoding_while_nobody_subscribes() -> None:
         wait_until(lambda: pub.matching, 5.0, "matching status after the subscription")
 
         def delivered() -> bool:
-            pub.put(msg)  # the declaration race (STACK_NOTES): the first puts after matching may be lost
+            pub.put(msg)  # the declaration race (docs/stack_facts.md): the first puts after matching may be lost
             return bool(inbox.drain())
 
         wait_until(delivered, 5.0, "a delivered message")

@@ -43,7 +43,7 @@ def test_adjoint_matches_pinocchio_and_hand_formula() -> None:
 
 
 def test_sensor_to_com_matches_physics_notes_formula() -> None:
-    """Truth: PHYSICS_NOTES hand formula f_C = R_CS f_S, τ_C = R_CS τ_S + r × f_C (r = sensor origin in C),
+    """Truth: docs/physics.md hand formula f_C = R_CS f_S, τ_C = R_CS τ_S + r × f_C (r = sensor origin in C),
     computed from com_T_sensor without pinocchio's Force algebra."""
     rng = np.random.default_rng(8)
     for _ in range(20):

@@ -1,6 +1,6 @@
 """Gravity-gradient attitude dynamics of N rigid satellites (paper eqs. 4–7), with the frames made explicit.
 
-Formulation (see docs/ods.md and PHYSICS_NOTES, Attitude):
+Formulation (see docs/ods.md and docs/physics.md, Attitude):
 
 - ℂ = rotation matrix of the body relative to R (maps body coordinates to R coordinates), from the
   quaternion q = q_R_body (x, y, z, w). Row 1 of ℂ is the radial unit vector r̂ in body axes, row 3 the
@@ -33,7 +33,7 @@ def box_inertia(mass_kg: float, size_m: np.ndarray) -> np.ndarray:
     """Principal inertias (3,) [kg·m²] of a uniform box of `mass_kg` [kg] and edges `size_m` (3,) [m].
 
     I_x = m(b² + c²)/12 etc. for edges (a, b, c) along body x, y, z; 1 kg 0.2×0.2×0.1 m → 4.1667e-3,
-    4.1667e-3, 6.6667e-3 kg·m² (PHYSICS_NOTES).
+    4.1667e-3, 6.6667e-3 kg·m² (docs/physics.md).
     """
     size = np.asarray(size_m, dtype=float)
     if size.shape != (3,) or not np.all(np.isfinite(size)) or np.any(size <= 0.0):
@@ -124,7 +124,7 @@ def attitude_energy_integral(
 ) -> np.ndarray:
     """Jacobi-type integral E = ½ω_relᵀIω_rel + (3/2)Ω² r̂ᵀIr̂ − ½Ω² ĥᵀIĥ [J] (...,), conserved torque-free.
 
-    Holds for the gravity-gradient motion on a circular orbit (PHYSICS_NOTES); at Ω = 0 it is the kinetic energy.
+    Holds for the gravity-gradient motion on a circular orbit (docs/physics.md); at Ω = 0 it is the kinetic energy.
     """
     inertia = np.asarray(inertia_kgm2, dtype=float)
     r, h = _rows(q_R_body)

@@ -8,7 +8,7 @@ sub-steps the contact so that it is resolved in time.
 Why: the sim backend must produce the wrench a real sensor would read when the two mockups touch.
 Hunt–Crossley
 has a continuous force at first touch and no pull at separation (Kelvin–Voigt has both defects), and its
-restitution depends only on u₀ = χ·v_in, exactly (PHYSICS_NOTES "Contact"):
+restitution depends only on u₀ = χ·v_in, exactly (docs/physics.md "Contact"):
 
     u₀ − ln(1 + u₀) = −e·u₀ − ln(1 − e·u₀)
 
@@ -377,7 +377,7 @@ class ContactParams:
     """Contact material and integration parameters.
 
     Defaults: the paper's rigid satellite 1 against sponge satellite 2 — the sponge dominates the series
-    stiffness (PHYSICS_NOTES "Contact": sponge k ~ 1e3 N/m, e 0.1–0.3, contact ~80 ms at 0.1 m/s).
+    stiffness (docs/physics.md "Contact": sponge k ~ 1e3 N/m, e 0.1–0.3, contact ~80 ms at 0.1 m/s).
 
     Attributes:
         stiffness: k [N/mⁿ].

@@ -126,7 +126,7 @@ def cw_rhs(states: np.ndarray, accel: np.ndarray, omega: float) -> np.ndarray:
 
 
 def jacobi_integral(states: np.ndarray, omega: float) -> np.ndarray:
-    """ẋ²+ẏ²+ż² − 3Ω²x² + Ω²z² [m²/s²] (...,): conserved by force-free CW motion (PHYSICS_NOTES)."""
+    """ẋ²+ẏ²+ż² − 3Ω²x² + Ω²z² [m²/s²] (...,): conserved by force-free CW motion (docs/physics.md)."""
     s = np.asarray(states, dtype=float)
     v2 = np.sum(s[..., 3:6] ** 2, axis=-1)
     return v2 - 3.0 * omega**2 * s[..., 0] ** 2 + omega**2 * s[..., 2] ** 2

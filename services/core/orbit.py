@@ -26,7 +26,7 @@ def orbit_radius(altitude_m: float, body_radius_m: float = R_EARTH) -> float:
 def mean_motion(altitude_m: float, mu_m3ps2: float = MU_EARTH, body_radius_m: float = R_EARTH) -> float:
     """Orbital angular velocity Ω = √(μ/a³) [rad/s] of the virtual observer (paper §2, after eq. 3).
 
-    800 km gives 1.038128881280236e-3 rad/s (PHYSICS_NOTES).
+    800 km gives 1.038128881280236e-3 rad/s (docs/physics.md).
     """
     if not math.isfinite(mu_m3ps2) or mu_m3ps2 <= 0.0:
         raise ValueError(f"mu must be finite and > 0 m³/s², got {mu_m3ps2!r}")

@@ -4,7 +4,7 @@ A *virtual* copy of the robot (same kinematics, all inertias overwritten, no gra
 Cartesian force f = K_P e + K_D ė (Eq. 13) at the TCP; its joint accelerations q̈ = H⁻¹ Jᵀ f (Eq. 10) are integrated
 for a few internal steps per control cycle and the resulting joint positions are the robot's set-points.
 
-Virtual model (Table 1; PHYSICS_NOTES "The VFDM solver"): the end-effector link has mass m_e = 1 kg at the TCP and
+Virtual model (Table 1; docs/physics.md "The VFDM solver"): the end-effector link has mass m_e = 1 kg at the TCP and
 rotational inertia I_e = diag(1, 1, 1) kg·m²; every other moving link has mass m_l = 0.01 kg at its joint origin and
 inertia I_l = 1e-6·I_e. Then H = JᵀJ + (small link terms) with J the TCP Jacobian in base axes, so that
 J H⁻¹ Jᵀ ≈ I (Eq. 12: unit decoupled operational-space inertia) while the link terms bound q̈ at singularities.

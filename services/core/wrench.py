@@ -6,7 +6,7 @@ wrench on the mockup plus the mockup's weight, so: contact = reading − bias �
 
 Chain (`WrenchProcessor`): bias → gravity compensation → low-pass → adjoint to the COM → rotate into R.
 
-Adjoint (PHYSICS_NOTES "F/T processing"): f_C = R_CS f_S, τ_C = R_CS τ_S + r × f_C with r the sensor origin in
+Adjoint (docs/physics.md "F/T processing"): f_C = R_CS f_S, τ_C = R_CS τ_S + r × f_C with r the sensor origin in
 C, i.e. pinocchio's `C_T_S.act(pin.Force(f_S, τ_S))`.
 
 Pure: stdlib, numpy and pinocchio only; no globals, time is passed in.
@@ -57,7 +57,7 @@ def transform_wrench(
 def wrench_sensor_to_com(
     sensor_T_com: pin.SE3, force_sensor: np.ndarray, torque_sensor: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Move a wrench from the sensor frame S to the COM frame C (PHYSICS_NOTES "F/T processing").
+    """Move a wrench from the sensor frame S to the COM frame C (docs/physics.md "F/T processing").
 
     f_C = R_CS f_S, τ_C = R_CS τ_S + r × f_C with r the sensor origin in C: `sensor_T_com.actInv(Force)`.
     """

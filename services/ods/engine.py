@@ -4,7 +4,7 @@ One fixed internal step = the exact CW discretisation (eqs. 1–3, `services.cor
 and one RK4 step of eqs. (4)–(7) (`services.core.attitude`) for the attitude, with the contact wrench
 held constant over the step. Pure: no I/O, no clock — the live service and the deterministic simulation
 both drive it. Public state speaks the lab's language: attitude of the body relative to R, body rate
-relative to R (PHYSICS_NOTES: "at rest in the lab" is ω_rel = 0); internally ω is the inertial rate.
+relative to R (docs/physics.md: "at rest in the lab" is ω_rel = 0); internally ω is the inertial rate.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Recovery of an mcap file cut short (recorder killed with SIGKILL, machine crash).
 
-Such a file has no summary, footer or closing magic, and the standard reader cannot open it (STACK_NOTES). Every
+Such a file has no summary, footer or closing magic, and the standard reader cannot open it (docs/stack_facts.md). Every
 chunk the writer closed is complete on disk (the writer flushes after each chunk, `max_chunk_age_s` apart at
 most), so everything up to the last complete chunk is readable with the low-level `StreamReader`: `scan` yields
 those records, `recover` rewrites them into a new valid file. Reading (`services.recorder.reading`), review and

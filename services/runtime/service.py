@@ -215,7 +215,7 @@ def base_parser(prog: str, description: str, needs_id: bool) -> argparse.Argumen
 
 def set_realtime(priority: int) -> str:
     """Real-time scheduling for the fixed-rate loop (SCHED_FIFO): removes most wake-up jitter on a busy machine
-    (STACK_NOTES: Zenoh p99 from tens of ms to ≈ 0.25 ms). Returns "" or why it could not be set."""
+    (docs/stack_facts.md: Zenoh p99 from tens of ms to ≈ 0.25 ms). Returns "" or why it could not be set."""
     if priority <= 0:
         return ""
     if not 1 <= priority <= 99:

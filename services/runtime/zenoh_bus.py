@@ -1,4 +1,4 @@
-"""Zenoh session configuration and the live `ZenohBus` (STACK_NOTES: zenoh 1.x facts).
+"""Zenoh session configuration and the live `ZenohBus` (docs/stack_facts.md: zenoh 1.x facts).
 
 Safe by construction: peer mode, multicast scouting **off**, listening on loopback unless told otherwise, a
 short lease so a hung peer is noticed within about a second, and quick reconnects.
@@ -92,7 +92,7 @@ class ZenohPublisher:
 
     Periodic streams use DROP congestion control without `express`: a slow or stalled subscriber (a dashboard
     tab, an overloaded recorder) can never block a control loop; measured here, DROP without express lost no
-    message under CPU load (STACK_NOTES). Commands whose loss matters (the e-stop) use BLOCK.
+    message under CPU load (docs/stack_facts.md). Commands whose loss matters (the e-stop) use BLOCK.
     """
 
     def __init__(self, session: zenoh.Session, key: str, priority: zenoh.Priority, block: bool = False) -> None:
