@@ -42,7 +42,7 @@ from services.core.vfdm import VfdmParams, VirtualModelParams
 from services.core.wrench import ProcessorConfig
 from services.ftsensor.sim_backend import SimSensorParams
 from services.interfaces.lab import Lab, LabSensor, UrRtde, load_lab, resolve_lab_path
-from services.interfaces.scenario import Scenario, load_scenario, resolve_scenario_path
+from services.interfaces.scenario import SCENARIO_DIR, Scenario, load_scenario, resolve_scenario_path
 from services.ods.engine import SatelliteSpec
 
 T = TypeVar("T")
@@ -564,7 +564,9 @@ def load_plan(scenario: str | Path, lab: str | Path = "", overrides: Overrides |
     sc_path = resolve_scenario_path(str(scenario))
     sc = load_scenario(sc_path)
     lab_path = resolve_lab_path(str(lab or sc.lab))
-    return compile_plan(sc, load_lab(lab_path), overrides, name=str(scenario), scenario_path=sc_path,
+    # a shipped scenario goes by its name wherever it was named from (`up` passes paths to its children)
+    name = sc_path.stem if sc_path.resolve().parent == SCENARIO_DIR.resolve() else str(scenario)
+    return compile_plan(sc, load_lab(lab_path), overrides, name=name, scenario_path=sc_path,
                         lab_path=lab_path, lab_name=str(lab))
 
 

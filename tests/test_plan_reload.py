@@ -23,7 +23,8 @@ def versions(tap: object) -> dict[str, tuple[str, str]]:
     out = {}
     for name in SERVICES:
         service, ident = name.split("/")
-        r = tap.query(Keys().plan(service, ident), PlanRequest(op="status"), PlanReply)  # type: ignore[attr-defined]
+        r = tap.query(Keys().plan(service, ident), PlanRequest(op="status"), PlanReply,  # type: ignore[attr-defined]
+                      timeout_s=30.0)
         out[name] = (r.scenario, r.scenario_hash)
     return out
 
@@ -83,14 +84,13 @@ def test_dashboard_load_reloads_every_service_or_refuses_while_tracking() -> Non
     assert collision.content_hash != free.content_hash
     with running_up("collision") as (_up, tap, endpoint):
         tap.wait_alive(SERVICES)
-        assert set(versions(tap).values()) == {("collision", collision.content_hash)} or all(
-            h == collision.content_hash for _, h in versions(tap).values())
+        assert versions(tap) == {n: ("collision", collision.content_hash) for n in SERVICES}
         keys = Keys()
         bus = ZenohBus(ZenohOptions(listen=("tcp/127.0.0.1:0",), connect=(endpoint,)), keys, "dashboard", "dashboard")
         server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
         app = None
         try:
-            app = Dashboard(server, bus, keys, "collision", "", Options(env_map=False, query_timeout_s=10.0))
+            app = Dashboard(server, bus, keys, "collision", "", Options(env_map=False, query_timeout_s=30.0))
             wait_until(lambda: {("ods", "ods"), ("controller", "robot_1")} <= bus.alive_peers(), 20,
                        f"the services seen by the dashboard's bus (seen: {sorted(bus.alive_peers())})")
             # idle: load into every service
