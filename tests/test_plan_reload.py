@@ -91,7 +91,7 @@ def test_dashboard_load_reloads_every_service_or_refuses_while_tracking() -> Non
         app = None
         try:
             app = Dashboard(server, bus, keys, "collision", "", Options(env_map=False, query_timeout_s=30.0))
-            wait_until(lambda: {("ods", "ods"), ("controller", "robot_1")} <= bus.alive_peers(), 20,
+            wait_until(lambda: {tuple(n.split("/")) for n in SERVICES} <= bus.alive_peers(), 60,
                        f"the services seen by the dashboard's bus (seen: {sorted(bus.alive_peers())})")
             # idle: load into every service
             text = app.load_scenario("free_floating")
