@@ -63,6 +63,7 @@ from services.interfaces.messages import (
 )
 from services.interfaces.scenario import SCENARIO_DIR, Scenario, list_scenarios, load_scenario
 from services.interfaces.tomlconfig import ConfigError
+from services.runtime.sdnotify import SdNotify
 from services.runtime.service import (
     base_parser,
     install_stop_signals,
@@ -71,6 +72,7 @@ from services.runtime.service import (
     zenoh_options,
 )
 from services.runtime.zenoh_bus import QueryError, ZenohBus
+from services.runtime.zenoh_log import init_zenoh_log, log_session
 
 log = logging.getLogger("orbitemu.dashboard")
 
@@ -928,6 +930,17 @@ def options_from(args: argparse.Namespace) -> Options:
                    expect_recorder=args.expect_recorder, stale_after_s=args.stale_after_s)
 
 
+def watch_render_loop(app: Dashboard, stop: threading.Event, notify: SdNotify) -> None:
+    """Until `stop`: feed systemd's watchdog while the render loop makes progress (its frame count grows), so a
+    hung render loop stops the pings and systemd restarts the dashboard."""
+    frames = -1
+    period = max(0.05, min(1.0, notify.watchdog_s / 4)) if notify.watchdog_s else 0.5
+    while not stop.wait(period):
+        if app.frames != frames:
+            frames = app.frames
+            notify.ping()
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the dashboard until SIGINT/SIGTERM. Prints `dashboard: http://HOST:PORT` once serving."""
     args = build_parser().parse_args(argv)
@@ -949,11 +962,15 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     stop = threading.Event()
     install_stop_signals(stop)
+    init_zenoh_log()
+    zopts = zenoh_options(args, cfg)
     try:
-        bus = ZenohBus(zenoh_options(args, cfg), keys, SERVICE, IDENT)
+        bus = ZenohBus(zopts, keys, SERVICE, IDENT)
     except Exception as err:  # zenoh raises its own error type
         log.error("cannot open the Zenoh session", extra={"error": str(err)})
         return 3
+    links = log_session(bus.session, zopts)  # noqa: F841 - kept alive: logs every link up/down
+    notify = SdNotify()
     server: viser.ViserServer | None = None
     app: Dashboard | None = None
     try:
@@ -974,7 +991,9 @@ def main(argv: list[str] | None = None) -> int:
         shown_host = "127.0.0.1" if opts.host in ("0.0.0.0", "127.0.0.1", "localhost") else opts.host
         print(f"dashboard: http://{shown_host}:{port}", flush=True)
         log.info("serving", extra={"url": f"http://{shown_host}:{port}", "bind": opts.host, "scenario": scenario})
-        stop.wait()
+        notify.ready(f"serving http://{shown_host}:{port}")
+        watch_render_loop(app, stop, notify)
+        notify.stopping()
         return 0
     except Exception:
         log.exception("crashed")

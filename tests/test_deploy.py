@@ -1,48 +1,349 @@
-"""The deployment files parse and point at things that exist (what a lab would install)."""
+"""The shipped deployment does what docs/deploy.md says, as installed by `orbitemu deploy install` (issue 15).
+
+Each test guards one defect a new user hit: a Zenoh file whose endpoints the code threw away (recorder and
+dashboard sat alone), a lab file named by path that was never read, a well-known endpoint nobody listened on,
+no authentication or access control, units systemd would not accept — and, live, the recorder started by its
+unit's own command line records the ODS over mutual TLS.
+"""
 
 from __future__ import annotations
 
-import re
+import json
+import os
+import shutil
+import signal
+import subprocess
+import time
 from pathlib import Path
 
+import pytest
 import zenoh
 
-from services.cli import COMMANDS
+from services.deploy import certs
+from services.deploy.acl import lab_acl
+from services.deploy.install import DEPLOY, MACHINES, UNIT_DIR, Report, check, install, prefixed, verify_units
+from services.deploy.units import environment, exec_start, parse_unit, working_directory
 from services.interfaces.lab import load_lab
-from services.interfaces.scenario import load_scenario
-from services.interfaces.tomlconfig import load
-from services.runtime.service import ServiceConfig
+from services.interfaces.tomlconfig import ConfigError, load
+from services.recorder.reading import raw_messages
+from services.runtime.service import ServiceConfig, base_parser, resolve_config, zenoh_options
+from services.runtime.zenoh_bus import DEFAULT_LISTEN, ZenohOptions, config_endpoints, make_config
+from tests.support import ROOT, wait_until
 
-DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
-
-
-def test_zenoh_configs_parse_and_keep_multicast_off() -> None:
-    """Zenoh's own JSON5 parser accepts them; none enables multicast scouting."""
-    for f in sorted((DEPLOY / "zenoh").glob("*.json5")):
-        zenoh.Config.from_file(str(f))
-        assert re.search(r"multicast:\s*\{\s*enabled:\s*false", f.read_text()), f
+SIM, CTL = "10.99.0.1", "10.99.0.2"  # only written into files here; nothing is sent to them
 
 
-def test_service_configs_are_valid_and_consistent() -> None:
-    """Every service config is strict-valid; its scenario, lab and id exist; its instance maps to a command."""
-    for f in sorted((DEPLOY / "config").glob("*.toml")):
+@pytest.fixture(scope="module")
+def cert_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    d = tmp_path_factory.mktemp("certs")
+    certs.make_lab_certs(d, certs.lab_identities(["robot_1", "robot_2"], ["ft_1", "ft_2"], SIM, CTL))
+    return d
+
+
+def _install(prefix: Path, cert_dir: Path, sim: str = SIM, ctl: str = CTL) -> Report:
+    report = Report()
+    for machine in MACHINES:
+        install(machine, prefix, sim, ctl, cert_dir, str(ROOT / ".venv/bin/python"), ROOT, "default", report)
+    return report
+
+
+@pytest.fixture(scope="module")
+def prefix(tmp_path_factory: pytest.TempPathFactory, cert_dir: Path) -> Path:
+    p = tmp_path_factory.mktemp("prefix")
+    assert not _install(p, cert_dir).failed
+    return p
+
+
+def unit_of(prefix: Path, instance_unit: str) -> tuple[Path, str]:
+    """(unit file, instance) for `orbitemu-controller@robot_1.service` or `orbitemu-ods.service`."""
+    name, _, rest = instance_unit.partition("@")
+    if rest:
+        inst = rest.removesuffix(".service")
+        return prefix / UNIT_DIR / f"{name}@.service", inst
+    return prefix / UNIT_DIR / instance_unit, ""
+
+
+def service_zenoh(argv: list[str]) -> dict[str, object]:
+    """What Zenoh config the service started by `argv` (a unit's ExecStart) opens: its flags and config file
+    resolved exactly as `run_node_service` does."""
+    sub = argv[1]
+    parser = base_parser(f"orbitemu {sub}", "", needs_id=sub in ("controller", "ftsensor"))
+    args, _ = parser.parse_known_args(argv[2:])
+    cfg = resolve_config(args)
+    return config_endpoints(make_config(zenoh_options(args, cfg)))
+
+
+# ---- configuration that means what it says ---------------------------------------------------------------------
+
+
+def test_zenoh_file_is_used_as_written(tmp_path: Path) -> None:
+    """The file's endpoints, lease and TLS survive; only multicast is forced off; flags replace endpoints; what
+    the file leaves out gets our safe defaults (the old make_config replaced connect with [] and listen with
+    loopback: the recorder and dashboard units sat alone)."""
+    f = tmp_path / "z.json5"
+    f.write_text('{ mode: "peer", scouting: { multicast: { enabled: true } },'
+                 ' listen: { endpoints: ["tcp/10.99.0.1:7447"] }, connect: { endpoints: ["tcp/10.99.0.2:7447"] },'
+                 ' transport: { link: { tx: { lease: 700 } } } }')
+    conf = make_config(ZenohOptions(config_file=str(f)))
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/10.99.0.2:7447"]
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/10.99.0.1:7447"]
+    assert json.loads(conf.get_json("transport/link/tx/lease")) == 700
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    conf = make_config(ZenohOptions(config_file=str(f), listen=("tcp/127.0.0.1:0",), connect=("tcp/127.0.0.1:1",)))
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:1"]
+    # a file that says nothing: loopback only, 1 s lease, quick reconnects (never Zenoh's tcp/[::]:0)
+    empty = tmp_path / "e.json5"
+    empty.write_text("{}")
+    for c in (make_config(ZenohOptions(config_file=str(empty))), make_config(ZenohOptions())):
+        assert json.loads(c.get_json("listen/endpoints")) == list(DEFAULT_LISTEN)
+        assert json.loads(c.get_json("connect/endpoints")) == []
+        assert json.loads(c.get_json("transport/link/tx/lease")) == 1000
+        assert json.loads(c.get_json("scouting/multicast/enabled")) is False
+
+
+def test_every_installed_service_gets_its_endpoints_and_someone_listens_on_each(prefix: Path) -> None:
+    """Each unit's own command line yields a mutually authenticated, access-controlled session listening on its
+    machine's address and connecting to well-known endpoints that another service of the deployment listens on
+    (the control computer's had no listener; recorder and dashboard connected nowhere)."""
+    listens: dict[str, str] = {}
+    connects: dict[str, list[str]] = {}
+    for machine, m in MACHINES.items():
+        own = SIM if machine == "simulator" else CTL
+        for inst in m.instances:
+            unit, i = unit_of(prefix, inst)
+            argv = exec_start(unit, i)
+            z = service_zenoh(argv)
+            assert z["mtls"] and z["access_control"], (inst, z)
+            assert str(z["identity"]).endswith(".crt") and Path(str(z["identity"])).exists(), (inst, z)
+            for ep in z["listen"]:  # type: ignore[attr-defined]
+                assert ep.startswith(f"tls/{own}:"), (inst, ep)
+                listens[ep] = inst
+            connects[inst] = list(z["connect"])  # type: ignore[arg-type]
+            assert connects[inst], f"{inst} connects nowhere"
+    for inst, eps in connects.items():
+        for ep in eps:
+            assert ep in listens, f"{inst} connects to {ep}, which no service listens on"
+            assert listens[ep] != inst, f"{inst} connects to itself"
+    for inst in ("orbitemu-recorder.service", "orbitemu-dashboard.service"):
+        assert sorted(connects[inst]) == sorted([f"tls/{SIM}:7447", f"tls/{CTL}:7447"]), connects[inst]
+
+
+def test_lab_file_named_by_path_is_the_one_read(prefix: Path, tmp_path: Path) -> None:
+    """The configs name /etc/orbitemu/lab.toml; an edit there is what the controller loads (it used to load
+    deploy/labs/default.toml whatever the user edited); a name still resolves in deploy/labs/."""
+    cfg = load(prefix / "etc/orbitemu/controller_robot_1.toml", ServiceConfig)
+    assert cfg.lab == str(prefix / "etc/orbitemu/lab.toml")
+    lab_file = Path(cfg.lab)
+    original = lab_file.read_text()
+    try:
+        lab_file.write_text(original.replace("payload_mass_kg = 1.2", "payload_mass_kg = 1.35"))
+        assert load_lab(cfg.lab).robot_by_id("robot_1").payload_mass_kg == 1.35
+    finally:
+        lab_file.write_text(original)
+    assert load_lab("default").robot_by_id("robot_1").payload_mass_kg == 1.2
+    with pytest.raises(FileNotFoundError, match=r"nowhere\.toml"):
+        load_lab(str(tmp_path / "nowhere.toml"))
+
+
+def test_service_configs_are_strict_and_name_existing_things(prefix: Path) -> None:
+    """Every installed service config is strict-valid, its scenario/lab/id exist, its certificate and key too."""
+    for f in sorted((prefix / "etc/orbitemu").glob("*.toml")):
+        if f.name == "lab.toml":
+            continue
         cfg = load(f, ServiceConfig)
-        command = f.stem.split("_", 1)[0]
-        assert command in COMMANDS, f
-        sc = load_scenario(cfg.scenario)
-        lab = load_lab(cfg.lab or sc.lab)
-        if command == "controller":
-            sc.robot_by_id(cfg.id)
+        assert Path(cfg.zenoh.config).exists() and Path(cfg.zenoh.certificate).exists(), f
+        assert Path(cfg.zenoh.private_key).exists(), f
+        lab = load_lab(cfg.lab)
+        if f.stem.startswith("controller_"):
             lab.robot_by_id(cfg.id)
-        if command == "ftsensor":
-            sc.sensor_by_id(cfg.id)
+        if f.stem.startswith("ftsensor_"):
             lab.sensor_by_id(cfg.id)
+    bad = prefix / "bad.toml"
+    bad.write_text('[zenoh]\ncertficate = "x"\n')
+    with pytest.raises(ConfigError, match="certficate"):
+        load(bad, ServiceConfig)
 
 
-def test_systemd_units_run_orbitemu_with_a_clean_stop() -> None:
-    """Each unit starts an orbitemu subcommand and stops it with SIGTERM (the services' clean shutdown)."""
-    units = sorted((DEPLOY / "systemd").glob("*.service"))
-    assert units
-    for u in units:
-        text = u.read_text()
-        assert "ExecStart=" in text and "orbitemu" in text and "KillSignal=SIGTERM" in text, u
+def test_access_control_is_the_lab_rule_set_everywhere() -> None:
+    """Both machines' Zenoh files carry exactly `lab_acl` for the shipped lab (default deny), mutual TLS and
+    tls endpoints only (there was no authentication and no access control)."""
+    want = zenoh.Config()
+    want.insert_json5("access_control", json.dumps(lab_acl([("robot_1", "sat1", "ft_1"), ("robot_2", "sat2", "ft_2")])))
+    for f in sorted((DEPLOY / "zenoh").glob("*.json5")):
+        conf = zenoh.Config.from_file(str(f))
+        assert json.loads(conf.get_json("access_control")) == json.loads(want.get_json("access_control")), f
+        acl = json.loads(conf.get_json("access_control"))
+        assert acl["enabled"] is True and acl["default_permission"] == "deny"
+        tls = json.loads(conf.get_json("transport/link/tls"))
+        assert tls["enable_mtls"] is True and tls["root_ca_certificate"], f
+        assert all(ep.startswith("tls/") for ep in json.loads(conf.get_json("connect/endpoints"))), f
+        assert json.loads(conf.get_json("scouting/multicast/enabled")) is False, f
+
+
+def test_acl_grants_exactly_the_issue_rules() -> None:
+    """Who may put what, read from the rule set: sat states only ods; robot R only controller-R; sensor S's raw
+    and processed wrench only ftsensor-S; e-stop and the command queries only operators."""
+    acl = lab_acl([("robot_1", "sat1", "ft_1"), ("robot_2", "sat2", "ft_2")])
+    rules = {r["id"]: r for r in acl["rules"]}  # type: ignore[union-attr,index]
+    grants: dict[str, set[tuple[str, str]]] = {}
+    for pol in acl["policies"]:  # type: ignore[union-attr]
+        for subj in pol["subjects"]:  # type: ignore[index]
+            for rid in pol["rules"]:  # type: ignore[index]
+                r = rules[rid]
+                if r["flows"] == ["ingress"]:
+                    grants.setdefault(subj, set()).update((msg, k) for msg in r["messages"] for k in r["key_exprs"])
+
+    def who(msg: str, key: str) -> set[str]:
+        return {s for s, g in grants.items() if (msg, key) in g}
+
+    assert who("put", "emu/sat/sat1/state") == {"ods"}
+    assert who("declare_queryable", "emu/ods/control") == {"ods"}
+    assert who("put", "emu/robot/robot_2/target") == {"controller-robot_2"}
+    assert who("put", "emu/robot/robot_1/state") == {"controller-robot_1"}
+    assert who("put", "emu/ft/ft_1/raw") == who("put", "emu/sat/sat1/wrench") == {"ftsensor-ft_1"}
+    assert who("put", "emu/estop") == {"operators"}
+    assert who("query", "emu/ods/control") == who("query", "emu/robot/*/gains") == {"operators"}
+    assert who("declare_subscriber", "emu/**") == {"anyone"}
+    subjects = {s["id"]: s for s in acl["subjects"]}  # type: ignore[union-attr,index]
+    assert subjects["operators"]["cert_common_names"] == ["dashboard", "operator"]
+
+
+# ---- systemd -----------------------------------------------------------------------------------------------------
+
+
+NO_SYSTEMD = "systemd-analyze not installed (.ci/run installs systemd)"
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason=NO_SYSTEMD)
+def test_units_pass_systemd_analyze_verify(prefix: Path, tmp_path: Path) -> None:
+    """Every installed unit verifies clean; a unit with a mistake does not (the check can fail)."""
+    units = sorted((prefix / UNIT_DIR).iterdir())
+    clean, out = verify_units(units)
+    assert clean, out
+    broken = tmp_path / "orbitemu-broken.service"
+    broken.write_text((prefix / UNIT_DIR / "orbitemu-ods.service").read_text().replace("Type=notify", "Type=notfy"))
+    clean, out = verify_units([broken])
+    assert not clean and "notfy" in out, out
+
+
+def test_units_are_hardened_notify_services(prefix: Path) -> None:
+    """Type=notify with a watchdog, restart on failure, an unprivileged user, no new privileges, a read-only
+    system with only the state and cache directories writable, no capabilities; per-machine targets want every
+    instance; the installed command line is the shipped one with the prefix moved."""
+    for machine, m in MACHINES.items():
+        target = next(u for u in m.units if u.endswith(".target"))
+        assert target == f"orbitemu-{machine}.target"
+        wants = " ".join(parse_unit(prefix / UNIT_DIR / target)["Unit.Wants"]).split()
+        assert sorted(wants) == sorted(m.instances)
+        for inst in m.instances:
+            unit, i = unit_of(prefix, inst)
+            u = parse_unit(unit)
+            svc = {k.split(".", 1)[1]: v[-1] for k, v in u.items() if k.startswith("Service.")}
+            assert svc["Type"] == "notify" and float(svc["WatchdogSec"]) > 0, inst
+            assert svc["Restart"] == "on-failure" and svc["KillSignal"] == "SIGTERM", inst
+            assert svc["User"] not in ("", "root", "0") and svc["NoNewPrivileges"] == "yes", inst
+            assert svc["ProtectSystem"] == "strict" and svc["CapabilityBoundingSet"] == "", inst
+            assert "orbitemu" in u["Service.StateDirectory"] and svc["CacheDirectory"] == "orbitemu", inst
+            assert u["Unit.PartOf"] == [target], inst
+            shipped = DEPLOY / "systemd" / unit.name
+            assert exec_start(unit, i) == exec_start_prefixed(shipped, prefix, i), inst
+            argv = exec_start(unit, i)
+            assert argv[0] == str(prefix / "opt/orbitemu/bin/orbitemu") and os.access(argv[0], os.X_OK)
+            assert argv[1] == unit.name.split("-", 1)[1].split("@")[0].split(".")[0], inst
+            if "controller" in inst or "ods" in inst or "ftsensor" in inst:
+                assert svc["CPUSchedulingPolicy"] == "fifo" and svc["LimitMEMLOCK"] == "infinity", inst
+
+
+def exec_start_prefixed(shipped: Path, prefix: Path, instance: str) -> list[str]:
+    """The shipped unit's ExecStart with the install prefix substituted (what the two-host test runs)."""
+    tmp = prefix / ".shipped.service"
+    tmp.write_text(prefixed(prefix, shipped.read_text()))
+    try:
+        return exec_start(tmp, instance)
+    finally:
+        tmp.unlink()
+
+
+# ---- install and check -------------------------------------------------------------------------------------------
+
+
+def test_install_is_idempotent_and_keeps_the_users_edits(tmp_path: Path, cert_dir: Path) -> None:
+    """A second install changes nothing; an edited config is kept (shipped version beside it as .new); the lab
+    calibration is never overwritten."""
+    p = tmp_path / "root"
+    _install(p, cert_dir)
+    again = _install(p, cert_dir)
+    assert {lv for lv, _ in again.lines} == {"ok"}, [x for x in again.lines if x[0] != "ok"]
+    cfg = p / "etc/orbitemu/ods.toml"
+    cfg.write_text(cfg.read_text().replace(f"tls/{SIM}:7447", f"tls/{SIM}:7500"))
+    lab = p / "etc/orbitemu/lab.toml"
+    lab.write_text(lab.read_text() + "\n# calibrated 2026-12-17\n")
+    third = _install(p, cert_dir)
+    assert ("kept", f"{cfg} (edited here; the shipped version is ods.toml.new)") in third.lines
+    assert "7500" in cfg.read_text() and "calibrated" in lab.read_text()
+    assert (p / "etc/orbitemu/ods.toml.new").exists()
+
+
+def test_check_passes_on_a_good_install_and_names_each_problem(tmp_path: Path, cert_dir: Path) -> None:
+    """`deploy check` is clean on a fresh install (addresses on loopback so the listeners are local) and fails
+    naming the file when a certificate is missing, has another identity's name, or a unit is missing."""
+    p = tmp_path / "root"
+    _install(p, cert_dir, "127.0.0.2", "127.0.0.3")
+    for machine in MACHINES:
+        r = Report()
+        check(machine, p, r, reach=False)
+        assert not r.failed, [x for x in r.lines if x[0] == "FAIL"]
+    tls = p / "etc/orbitemu/tls"
+    shutil.copyfile(tls / "ods.crt", tls / "recorder.crt")
+    (tls / "dashboard.key").unlink()
+    (p / UNIT_DIR / "orbitemu-ods.service").unlink()
+    r = Report()
+    check("simulator", p, r, reach=False)
+    fails = " | ".join(t for lv, t in r.lines if lv == "FAIL")
+    assert "recorder.crt: common name 'ods', expected 'recorder'" in fails, fails
+    assert "dashboard.crt or its key missing" in fails and "orbitemu-ods.service missing" in fails, fails
+
+
+# ---- live: the recorder's unit records the ODS over mutual TLS ---------------------------------------------------
+
+
+@pytest.mark.live
+def test_recorder_started_by_its_unit_records_the_ods(tmp_path: Path) -> None:
+    """ODS and recorder started with exactly their installed units' command lines (addresses 127.0.0.2/3 on
+    loopback, mutual TLS, access control): the recorder connects through the files as shipped and its recording
+    holds the ODS's status and satellite states (it used to record nothing)."""
+    sim, ctl = "127.0.0.2", "127.0.0.3"
+    cdir = tmp_path / "certs"
+    certs.make_lab_certs(cdir, certs.lab_identities(["robot_1", "robot_2"], ["ft_1", "ft_2"], sim, ctl))
+    p = tmp_path / "root"
+    _install(p, cdir, sim, ctl)
+    procs: list[subprocess.Popen[bytes]] = []
+    logs: dict[str, Path] = {}
+    try:
+        for inst in ("orbitemu-recorder.service", "orbitemu-ods.service"):
+            unit, i = unit_of(p, inst)
+            logs[inst] = tmp_path / f"{inst}.log"
+            env = {**os.environ, **environment(unit, i)}
+            with open(logs[inst], "wb") as out:
+                procs.append(subprocess.Popen(exec_start(unit, i), stdout=out, stderr=subprocess.STDOUT, env=env,
+                                              cwd=working_directory(unit, i) or None, start_new_session=True))
+        wait_until(lambda: "peer_identity=ods" in logs["orbitemu-recorder.service"].read_text(), 60,
+                   "the recorder's mutually authenticated link to the ods")
+        wait_until(lambda: "msg=started" in logs["orbitemu-ods.service"].read_text(), 60, "the ods to start")
+        time.sleep(1.5)  # three status periods of the ODS on the recording (status every 0.5 s)
+    finally:
+        for pr in procs:
+            if pr.poll() is None:
+                os.killpg(pr.pid, signal.SIGTERM)
+        for pr in procs:
+            try:
+                pr.wait(15)
+            except subprocess.TimeoutExpired:
+                os.killpg(pr.pid, signal.SIGKILL)
+                pr.wait(5)
+    runs = list((p / "var/lib/orbitemu/runs").glob("run-*.mcap"))
+    assert len(runs) == 1, (runs, logs["orbitemu-recorder.service"].read_text()[-2000:])
+    keys = {k for _, k, _, _ in raw_messages(runs[0])}
+    assert "emu/status/ods/ods" in keys and "emu/sat/sat1/state" in keys, keys
+    assert "access_control=True" in logs["orbitemu-ods.service"].read_text()

@@ -29,7 +29,9 @@ from services.interfaces.messages import ServiceStatus, Time
 from services.interfaces.tomlconfig import ConfigError, load
 from services.runtime.bus import Bus, Inbox, Latest, Received
 from services.runtime.loop import FixedRateLoop, LoopStats
+from services.runtime.sdnotify import SdNotify
 from services.runtime.zenoh_bus import ZenohBus, ZenohOptions, add_zenoh_args, options_from_args
+from services.runtime.zenoh_log import init_zenoh_log, log_session
 
 log = logging.getLogger("orbitemu")
 
@@ -39,10 +41,14 @@ STATUS_PERIOD_S = 0.5
 class ZenohSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """`[zenoh]` of a service config."""
 
-    listen: list[str] = msgspec.field(default_factory=lambda: ["tcp/127.0.0.1:0"])
+    #: [] = not given: the Zenoh file's endpoints, or loopback only without a file
+    listen: list[str] = msgspec.field(default_factory=list)
     connect: list[str] = msgspec.field(default_factory=list)
     config: str = ""
     lease_ms: Annotated[int, msgspec.Meta(ge=100, le=60_000)] = 1000
+    #: this process's TLS identity: certificate (common name = its access-control subject) and private key
+    certificate: str = ""
+    private_key: str = ""
 
 
 class ServiceConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -268,7 +274,7 @@ def zenoh_options(args: argparse.Namespace, cfg: ServiceConfig) -> ZenohOptions:
     """Zenoh options from the config's [zenoh] with the flags on top."""
     base = ZenohOptions(
         listen=tuple(cfg.zenoh.listen), connect=tuple(cfg.zenoh.connect), config_file=cfg.zenoh.config,
-        lease_ms=cfg.zenoh.lease_ms,
+        lease_ms=cfg.zenoh.lease_ms, tls_certificate=cfg.zenoh.certificate, tls_private_key=cfg.zenoh.private_key,
     )
     return options_from_args(args, base)
 
@@ -312,11 +318,15 @@ def run_node_service(
         return 2
     stop = threading.Event()
     install_stop_signals(stop)
+    init_zenoh_log()
+    opts = zenoh_options(args, cfg)
     try:
-        bus = ZenohBus(zenoh_options(args, cfg), keys, service, ident, announce=False)
+        bus = ZenohBus(opts, keys, service, ident, announce=False)
     except Exception as err:  # zenoh raises its own error type
         log.error("cannot open the Zenoh session", extra={"error": str(err)})
         return 3
+    links = log_session(bus.session, opts)  # noqa: F841 - kept alive: logs every link up/down
+    notify = SdNotify()
     node: Node | None = None
     try:
         try:
@@ -342,14 +352,18 @@ def run_node_service(
             for holder in sources:
                 holder.notify = wake
         log.info("started", extra={"rate_hz": node.rate_hz, "key_prefix": keys.prefix,
-                                   "scheduling": "event-driven" if wake else "time-driven"})
+                                   "scheduling": "event-driven" if wake else "time-driven",
+                                   "watchdog_s": notify.watchdog_s, "systemd_notify": notify.enabled})
+        notify.ready(f"{service} {ident} ticking at {node.rate_hz:g} Hz")
 
-        def tick(_mono_ns: int) -> None:
+        def tick(mono_ns: int) -> None:
             bus.poll_queries()
             node.tick(bus.clock.now_ns())
             status.maybe_publish()
+            notify.ping(mono_ns)  # from the loop itself: a hung loop stops the pings, systemd restarts it
 
         loop.run(tick, stop, wake, node.ready if wake else None)
+        notify.stopping()
         status.maybe_publish(force=True)
         log.info(
             "stopped",

@@ -33,12 +33,17 @@ DEFAULT_LISTEN = ("tcp/127.0.0.1:0",)
 class ZenohOptions:
     """Where a process listens and connects; an optional Zenoh JSON5 config file underneath."""
 
-    listen: tuple[str, ...] = DEFAULT_LISTEN
+    #: () = not given: the config file's, else DEFAULT_LISTEN (loopback only)
+    listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
     config_file: str = ""
     lease_ms: int = 1000
     mode: str = "peer"
     extra: dict[str, str] = field(default_factory=dict)
+    #: This process's TLS identity (certificate whose common name is its access-control subject) and key;
+    #: "" = as the config file says.
+    tls_certificate: str = ""
+    tls_private_key: str = ""
 
 
 def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
@@ -61,30 +66,59 @@ def options_from_args(args: argparse.Namespace, base: ZenohOptions | None = None
         config_file=args.zenoh_config or base.config_file,
         lease_ms=base.lease_ms,
         mode=base.mode,
+        tls_certificate=base.tls_certificate,
+        tls_private_key=base.tls_private_key,
     )
 
 
 def make_config(opts: ZenohOptions) -> zenoh.Config:
-    """A Zenoh config: file (if any), then our safety settings and endpoints on top."""
+    """A Zenoh config. Without a file: our safe defaults (peer, loopback listener, no connects, 1 s lease, quick
+    reconnects) with `opts` on top. With a file (`opts.config_file`), the file is used as written: our code
+    only forces multicast scouting off (the one setting no orbitemu process may have, STACK_NOTES) and fills
+    the settings the file leaves at Zenoh's built-in default; `opts.listen`/`opts.connect` given explicitly
+    (flags or the service config) and a TLS identity replace the file's values."""
+    builtin = zenoh.Config()
     if opts.config_file:
         path = Path(opts.config_file)
         if not path.exists():
             raise FileNotFoundError(f"--zenoh-config {path}: file not found")
         conf = zenoh.Config.from_file(str(path))
+        explicit_listen, explicit_connect = bool(opts.listen), bool(opts.connect)
     else:
         conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(opts.mode))
+        explicit_listen = explicit_connect = True
+
+    def fill(key: str, value: str, override: bool = False) -> None:
+        """Set `key` if `override`, or if the config holds Zenoh's built-in default there (= left out)."""
+        if override or conf.get_json(key) == builtin.get_json(key):
+            conf.insert_json5(key, value)
+
     conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", json.dumps(list(opts.listen)))
-    conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
-    conf.insert_json5("transport/link/tx/lease", str(int(opts.lease_ms)))
-    conf.insert_json5("transport/link/tx/keep_alive", "4")
-    conf.insert_json5(
-        "connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5})
-    )
+    fill("mode", json.dumps(opts.mode))
+    fill("listen/endpoints", json.dumps(list(opts.listen or DEFAULT_LISTEN)), explicit_listen)
+    fill("connect/endpoints", json.dumps(list(opts.connect)), explicit_connect)
+    fill("transport/link/tx/lease", str(int(opts.lease_ms)))
+    fill("connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}))
+    if opts.tls_certificate or opts.tls_private_key:
+        for side in ("listen", "connect"):
+            conf.insert_json5(f"transport/link/tls/{side}_certificate", json.dumps(opts.tls_certificate))
+            conf.insert_json5(f"transport/link/tls/{side}_private_key", json.dumps(opts.tls_private_key))
     for k, v in opts.extra.items():
         conf.insert_json5(k, v)
     return conf
+
+
+def config_endpoints(conf: zenoh.Config) -> dict[str, object]:
+    """What a process will listen on and connect to, and whether its links are authenticated (for its log)."""
+    tls = json.loads(conf.get_json("transport/link/tls"))
+    return {
+        "listen": json.loads(conf.get_json("listen/endpoints")),
+        "connect": json.loads(conf.get_json("connect/endpoints")),
+        "mode": json.loads(conf.get_json("mode")) or "peer",
+        "mtls": bool(tls.get("enable_mtls")),
+        "identity": tls.get("connect_certificate") or "",
+        "access_control": bool(json.loads(conf.get_json("access_control/enabled"))),
+    }
 
 
 class ZenohPublisher:

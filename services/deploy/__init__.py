@@ -1,0 +1,1 @@
+"""`orbitemu deploy`: the lab deployment as installable files (certificates, configs, systemd units) and checks."""

@@ -1,0 +1,70 @@
+"""The lab's Zenoh access control, as data: who may put, declare or answer what (docs/deploy.md).
+
+Enforced by Zenoh itself in every receiving session (ingress), so every process carries the same block:
+- only `ods` puts satellite states and answers `ods/control`;
+- only `controller-R` puts robot R's state and target and answers its gains;
+- only `ftsensor-S` puts sensor S's raw wrench and the processed wrench of its satellite, and answers its
+  commands;
+- only operator identities (`dashboard`, `operator` = `orbitemu ctl`) put the e-stop and send gains, scenario
+  control and sensor command queries;
+- everyone may subscribe (and watch liveliness); each identity announces only its own liveliness and status.
+Egress is allowed to every subject: a process trusts itself, its peers filter what they receive.
+The shipped `deploy/zenoh/*.json5` hold this block verbatim; a test checks they equal `lab_acl(...)`.
+"""
+
+from __future__ import annotations
+
+from services.deploy.certs import OPERATORS
+
+ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
+                "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"]
+
+
+def _rule(rid: str, messages: list[str], keys: list[str], flows: list[str] | None = None) -> dict[str, object]:
+    return {"id": rid, "permission": "allow", "flows": flows or ["ingress"], "messages": messages, "key_exprs": keys}
+
+
+def _owns(rid: str, service: str, ident: str, puts: list[str], answers: list[str], p: str) -> list[dict[str, object]]:
+    """An identity's own keys: its puts, its queryables and replies, its liveliness token and status."""
+    rules = [_rule(rid + "-put", ["put"], [*puts, f"{p}/status/{service}/{ident}"]),
+             _rule(rid + "-alive", ["liveliness_token"], [f"{p}/alive/{service}/{ident}"])]
+    if answers:
+        rules.append(_rule(rid + "-answer", ["declare_queryable", "reply"], answers))
+    return rules
+
+
+def lab_acl(robot_sat_sensor: list[tuple[str, str, str]], prefix: str = "emu") -> dict[str, object]:
+    """The `access_control` block for robots, each with its satellite and sensor: [(robot, sat, sensor)]."""
+    p = prefix
+    rules: list[dict[str, object]] = [
+        _rule("egress-all", ALL_MESSAGES, [f"{p}/**"], ["egress"]),
+        _rule("subscribe", ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"], [f"{p}/**"]),
+    ]
+    subjects: list[dict[str, object]] = [{"id": "anyone"}]
+    policies: list[dict[str, object]] = [{"id": "everyone", "rules": ["egress-all", "subscribe"],
+                                          "subjects": ["anyone"]}]
+
+    def grant(name: str, service: str, ident: str, puts: list[str], answers: list[str]) -> None:
+        own = _owns(name, service, ident, puts, answers, p)
+        rules.extend(own)
+        subjects.append({"id": name, "cert_common_names": [name]})
+        policies.append({"id": name, "rules": [r["id"] for r in own], "subjects": [name]})
+
+    grant("ods", "ods", "ods", [f"{p}/sat/{sat}/state" for _, sat, _ in robot_sat_sensor], [f"{p}/ods/control"])
+    grant("recorder", "recorder", "recorder", [], [])
+    for robot, _, _ in robot_sat_sensor:
+        grant(f"controller-{robot}", "controller", robot, [f"{p}/robot/{robot}/state", f"{p}/robot/{robot}/target"],
+              [f"{p}/robot/{robot}/gains"])
+    for _, sat, sensor in robot_sat_sensor:
+        grant(f"ftsensor-{sensor}", "ftsensor", sensor, [f"{p}/ft/{sensor}/raw", f"{p}/sat/{sat}/wrench"],
+              [f"{p}/ft/{sensor}/command"])
+    operate = [
+        _rule("operate-put", ["put"], [f"{p}/estop", f"{p}/status/dashboard/dashboard"]),
+        _rule("operate-query", ["query"], [f"{p}/ods/control", f"{p}/robot/*/gains", f"{p}/ft/*/command"]),
+        _rule("operate-alive", ["liveliness_token"], [f"{p}/alive/dashboard/dashboard", f"{p}/alive/ctl/*"]),
+    ]
+    rules.extend(operate)
+    subjects.append({"id": "operators", "cert_common_names": list(OPERATORS)})
+    policies.append({"id": "operators", "rules": [r["id"] for r in operate], "subjects": ["operators"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}

@@ -1,0 +1,365 @@
+"""`orbitemu deploy certs|install|check`: put the shipped deployment (`deploy/`) on a lab computer, and say what
+is wrong with it.
+
+The shipped files name absolute paths (/opt/orbitemu, /etc/orbitemu, /var/lib/orbitemu, /var/cache/orbitemu)
+and example addresses (192.168.10.1 = simulator computer, 192.168.10.2 = control computer). `install` copies
+them under `--prefix` (default /) with those paths and addresses replaced, idempotently: units and the launcher
+are ours and always refreshed; a config file the user edited is kept (the shipped version is written beside it
+as `.new`); the lab calibration is never overwritten. A user edits only addresses, the lab calibration and the
+robot/sensor hardware fields.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import filecmp
+import ipaddress
+import os
+import re
+import shutil
+import socket
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from services.deploy import certs as certs_mod
+
+ROOT = Path(__file__).resolve().parents[2]
+DEPLOY = ROOT / "deploy"
+SHIPPED_SIMULATOR, SHIPPED_CONTROL = "192.168.10.1", "192.168.10.2"
+#: absolute paths in the shipped files that move under --prefix
+PATH_ROOTS = ("/opt/orbitemu", "/etc/orbitemu", "/var/lib/orbitemu", "/var/cache/orbitemu")
+UNIT_DIR = "etc/systemd/system"
+
+
+@dataclass(frozen=True)
+class Machine:
+    """What one lab computer runs: units, service configs, its Zenoh file, its certificate identities."""
+
+    units: tuple[str, ...]
+    configs: tuple[str, ...]
+    zenoh: str
+    identities: tuple[str, ...]
+    #: unit instances started by the machine's target (template@instance)
+    instances: tuple[str, ...] = ()
+
+
+MACHINES: dict[str, Machine] = {
+    "simulator": Machine(
+        units=("orbitemu-ods.service", "orbitemu-recorder.service", "orbitemu-dashboard.service",
+               "orbitemu-simulator.target"),
+        configs=("ods", "recorder", "dashboard"),
+        zenoh="simulator-pc.json5",
+        identities=("ods", "recorder", "dashboard", "operator"),
+        instances=("orbitemu-ods.service", "orbitemu-recorder.service", "orbitemu-dashboard.service"),
+    ),
+    "control": Machine(
+        units=("orbitemu-controller@.service", "orbitemu-ftsensor@.service", "orbitemu-control.target"),
+        configs=("controller_robot_1", "controller_robot_2", "ftsensor_ft_1", "ftsensor_ft_2"),
+        zenoh="control-pc.json5",
+        identities=("controller-robot_1", "controller-robot_2", "ftsensor-ft_1", "ftsensor-ft_2", "operator"),
+        instances=("orbitemu-controller@robot_1.service", "orbitemu-controller@robot_2.service",
+                   "orbitemu-ftsensor@ft_1.service", "orbitemu-ftsensor@ft_2.service"),
+    ),
+}
+
+
+def prefixed(prefix: Path, text: str) -> str:
+    """`text` with the shipped absolute paths moved under `prefix` (unchanged for /)."""
+    root = str(prefix.resolve()).rstrip("/")
+    if not root:
+        return text
+    return re.sub("|".join(re.escape(p) for p in PATH_ROOTS), lambda m: root + m.group(0), text)
+
+
+def addressed(text: str, simulator: str, control: str) -> str:
+    """`text` with the example addresses replaced by the lab's."""
+    for a in (simulator, control):
+        ipaddress.ip_address(a)
+    return re.sub(r"192\.168\.10\.([12])\b", lambda m: simulator if m.group(1) == "1" else control, text)
+
+
+@dataclass
+class Report:
+    """What an install or check did or found, one line each."""
+
+    lines: list[tuple[str, str]] = field(default_factory=list)
+
+    def add(self, level: str, text: str) -> None:
+        """Record (and print) one line: ok, new, updated, kept, warn, FAIL."""
+        self.lines.append((level, text))
+        print(f"{level:>8}  {text}", flush=True)
+
+    @property
+    def failed(self) -> bool:
+        """Any FAIL line."""
+        return any(lv == "FAIL" for lv, _ in self.lines)
+
+
+def _write(path: Path, text: str, report: Report, mode: int = 0o644, keep_edits: bool = False) -> None:
+    """Write `text` to `path` unless it already says exactly that; with `keep_edits`, an existing different
+    file is the user's: kept, the shipped version goes to `<path>.new`."""
+    if path.exists():
+        old = path.read_text()
+        if old == text:
+            report.add("ok", f"{path} unchanged")
+            return
+        if keep_edits:
+            path.with_name(path.name + ".new").write_text(text)
+            report.add("kept", f"{path} (edited here; the shipped version is {path.name}.new)")
+            return
+        path.write_text(text)
+        path.chmod(mode)
+        report.add("updated", str(path))
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+    path.chmod(mode)
+    report.add("new", str(path))
+
+
+def launcher_text(python: str, source: Path) -> str:
+    """The `orbitemu` launcher: this checkout's code with its virtual environment's interpreter."""
+    return (
+        "#!/bin/sh\n"
+        "# orbitemu launcher, written by `orbitemu deploy install`: the checkout's code, its venv's interpreter.\n"
+        f"export PYTHONPATH={source}\n"
+        f'exec {python} -m services.cli "$@"\n'
+    )
+
+
+def install(machine: str, prefix: Path, simulator: str, control: str, certs_dir: Path | None,
+            python: str, source: Path, lab: str, report: Report) -> None:
+    """Install `machine`'s part of the deployment under `prefix` (idempotent)."""
+    m = MACHINES[machine]
+    etc = prefix / "etc/orbitemu"
+    for d in (etc / "zenoh", etc / "tls", prefix / UNIT_DIR, prefix / "opt/orbitemu/bin",
+              prefix / "var/lib/orbitemu/runs", prefix / "var/cache/orbitemu"):
+        d.mkdir(parents=True, exist_ok=True)
+    _write(prefix / "opt/orbitemu/bin/orbitemu", launcher_text(python, source), report, 0o755)
+    for unit in m.units:
+        _write(prefix / UNIT_DIR / unit, prefixed(prefix, (DEPLOY / "systemd" / unit).read_text()), report)
+    for name in m.configs:
+        text = addressed(prefixed(prefix, (DEPLOY / "config" / f"{name}.toml").read_text()), simulator, control)
+        _write(etc / f"{name}.toml", text, report, keep_edits=True)
+    zen = addressed(prefixed(prefix, (DEPLOY / "zenoh" / m.zenoh).read_text()), simulator, control)
+    _write(etc / "zenoh" / m.zenoh, zen, report, keep_edits=True)
+    lab_dst = etc / "lab.toml"
+    if lab_dst.exists():
+        report.add("ok", f"{lab_dst} kept (the lab's calibration is never overwritten)")
+    else:
+        from services.interfaces.lab import resolve_lab_path
+
+        shutil.copyfile(resolve_lab_path(lab), lab_dst)
+        report.add("new", f"{lab_dst} (from {lab}: edit it with the lab's calibration)")
+    tls = etc / "tls"
+    if certs_dir is not None:
+        for name in ("ca", *m.identities):
+            for ext in ((".crt",) if name == "ca" else (".crt", ".key")):
+                src, dst = certs_dir / f"{name}{ext}", tls / f"{name}{ext}"
+                if not src.exists():
+                    report.add("FAIL", f"{src} missing (run `orbitemu deploy certs --out {certs_dir}` first)")
+                    continue
+                if dst.exists() and filecmp.cmp(src, dst, shallow=False):
+                    report.add("ok", f"{dst} unchanged")
+                    continue
+                state = "updated" if dst.exists() else "new"
+                shutil.copyfile(src, dst)
+                dst.chmod(0o640 if ext == ".key" else 0o644)
+                report.add(state, str(dst))
+    elif not (tls / "ca.crt").exists():
+        report.add("warn", f"no certificates in {tls}: run `orbitemu deploy certs` and install with --certs DIR")
+    if prefix.resolve() == Path("/"):
+        _system_setup(tls, report)
+
+
+def _system_setup(tls: Path, report: Report) -> None:
+    """On the real machine: the service user, key ownership, systemd's view of the new units."""
+    if subprocess.run(["id", "orbitemu"], capture_output=True).returncode != 0:
+        r = subprocess.run(["useradd", "--system", "--no-create-home", "--shell", "/usr/sbin/nologin", "orbitemu"],
+                           capture_output=True, text=True)
+        report.add("new" if r.returncode == 0 else "FAIL", f"user orbitemu {r.stderr.strip()}")
+    for key in tls.glob("*.key"):
+        shutil.chown(key, "root", "orbitemu")
+    if Path("/run/systemd/system").exists():
+        subprocess.run(["systemctl", "daemon-reload"], check=False)
+        report.add("ok", "systemctl daemon-reload")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# check
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def verify_units(paths: list[Path]) -> tuple[bool, str]:
+    """`systemd-analyze verify` of unit files: (clean, its output)."""
+    exe = shutil.which("systemd-analyze")
+    if exe is None:
+        return False, "systemd-analyze not found (apt-get install systemd)"
+    env = dict(os.environ, SYSTEMD_LOG_LEVEL="notice")
+    r = subprocess.run([exe, "verify", "--man=no", *map(str, paths)], capture_output=True, text=True,
+                       timeout=60, env=env, cwd=paths[0].parent if paths else None)
+    out = (r.stdout + r.stderr).strip()
+    return r.returncode == 0 and not out, out
+
+
+def _local_address(host: str) -> bool:
+    try:
+        fam = socket.AF_INET6 if ":" in host else socket.AF_INET
+        with socket.socket(fam, socket.SOCK_STREAM) as s:
+            s.bind((host, 0))
+        return True
+    except OSError:
+        return False
+
+
+def _reachable(host: str, port: int, timeout_s: float = 1.0) -> str:
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            return ""
+    except OSError as err:
+        return str(err)
+
+
+def _split_endpoint(ep: str) -> tuple[str, str, int] | None:
+    m = re.match(r"^(tcp|tls|udp|quic)/\[?([^\]]+?)\]?:(\d+)(#.*)?$", ep)
+    return (m.group(1), m.group(2), int(m.group(3))) if m else None
+
+
+def check(machine: str, prefix: Path, report: Report, reach: bool = True) -> None:
+    """What is wrong with `machine`'s installation under `prefix`."""
+    import json
+
+    from services.interfaces.lab import load_lab
+    from services.interfaces.scenario import load_scenario
+    from services.interfaces.tomlconfig import ConfigError, load
+    from services.runtime.service import ServiceConfig
+    from services.runtime.zenoh_bus import ZenohOptions, config_endpoints, make_config
+
+    m = MACHINES[machine]
+    units = [prefix / UNIT_DIR / u for u in m.units]
+    missing = [u for u in units if not u.exists()]
+    for u in missing:
+        report.add("FAIL", f"{u} missing (run `orbitemu deploy install --machine {machine}`)")
+    if not missing:
+        clean, out = verify_units(units)
+        report.add("ok" if clean else "FAIL", "systemd-analyze verify: " + ("clean" if clean else out))
+    launcher = prefix / "opt/orbitemu/bin/orbitemu"
+    report.add("ok" if os.access(launcher, os.X_OK) else "FAIL", f"{launcher} executable")
+    tls = prefix / "etc/orbitemu/tls"
+    ca = tls / "ca.crt"
+    if not ca.exists():
+        report.add("FAIL", f"{ca} missing (orbitemu deploy certs; install --certs DIR)")
+    for name in m.identities:
+        crt = tls / f"{name}.crt"
+        if not crt.exists() or not (tls / f"{name}.key").exists():
+            report.add("FAIL", f"{crt} or its key missing")
+            continue
+        if not ca.exists():
+            continue
+        info = certs_mod.inspect(crt, ca)
+        days = (info.not_after - dt.datetime.now(dt.UTC)).days
+        if info.problem or info.common_name != name:
+            report.add("FAIL", f"{crt}: {info.problem or f'common name {info.common_name!r}, expected {name!r}'}")
+        elif days < 30:
+            report.add("warn", f"{crt} expires in {days} days (orbitemu deploy certs --force, then install)")
+        else:
+            report.add("ok", f"{crt} CN={name}, signed by the lab CA, valid {days} more days")
+    for name in m.configs:
+        path = prefix / "etc/orbitemu" / f"{name}.toml"
+        try:
+            cfg = load(path, ServiceConfig)
+            sc = load_scenario(cfg.scenario)
+            load_lab(cfg.lab or sc.lab)
+            opts = ZenohOptions(listen=tuple(cfg.zenoh.listen), connect=tuple(cfg.zenoh.connect),
+                                config_file=cfg.zenoh.config, tls_certificate=cfg.zenoh.certificate,
+                                tls_private_key=cfg.zenoh.private_key)
+            conf = make_config(opts)
+            info = config_endpoints(conf)
+        except (ConfigError, FileNotFoundError, KeyError, ValueError, Exception) as err:  # zenoh's own error too
+            report.add("FAIL", f"{path}: {err}")
+            continue
+        problems = []
+        if json.loads(conf.get_json("scouting/multicast/enabled")):
+            problems.append("multicast scouting on")
+        if not info["mtls"]:
+            problems.append("mutual TLS off")
+        if not info["access_control"]:
+            problems.append("access control off")
+        for ep in [*info["listen"], *info["connect"]]:  # type: ignore[misc]
+            parts = _split_endpoint(ep)
+            if parts is None or parts[0] != "tls":
+                problems.append(f"endpoint {ep} is not tls/<address>:<port>")
+        for ep in info["listen"]:  # type: ignore[attr-defined]
+            parts = _split_endpoint(ep)
+            if parts and not _local_address(parts[1]):
+                problems.append(f"listen {ep}: {parts[1]} is not an address of this machine")
+        report.add("FAIL" if problems else "ok", f"{path}: " + ("; ".join(problems) if problems else
+                   f"listen {','.join(info['listen'])} connect {','.join(info['connect'])}, mTLS, access control"))
+        if reach:
+            for ep in info["connect"]:  # type: ignore[attr-defined]
+                parts = _split_endpoint(ep)
+                if parts and not _local_address(parts[1]):
+                    err = _reachable(parts[1], parts[2])
+                    report.add("warn" if err else "ok", f"{name}: {ep} " + (
+                        f"unreachable ({err}): is the other computer up and its target started?" if err else
+                        "reachable"))
+    report.add(*_clock_hint())
+
+
+def _clock_hint() -> tuple[str, str]:
+    """Both computers' clocks must agree (staleness and latency use message stamps): is NTP/PTP synchronised?"""
+    exe = shutil.which("timedatectl")
+    if exe:
+        r = subprocess.run([exe, "show", "-p", "NTPSynchronized", "--value"], capture_output=True, text=True)
+        if r.stdout.strip() == "yes":
+            return "ok", "clock synchronised (timedatectl NTPSynchronized=yes)"
+    return "warn", ("clock synchronisation not confirmed: run chrony or PTP (ptp4l + phc2sys) against the other "
+                    "computer; `chronyc tracking` should show an offset well under 1 ms")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# CLI
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`orbitemu deploy certs|install|check`."""
+    p = argparse.ArgumentParser(prog="orbitemu deploy", description="Install and check the lab deployment.")
+    sub = p.add_subparsers(dest="what", required=True)
+    c = sub.add_parser("certs", help="make the lab CA and one certificate per identity (openssl)")
+    c.add_argument("--out", required=True, type=Path, help="directory for ca.key, ca.crt and <identity>.crt/.key")
+    c.add_argument("--days", type=int, default=825, help="validity of the identity certificates [days]")
+    c.add_argument("--force", action="store_true", help="renew existing identity certificates (same CA)")
+    for q in (c, sub.add_parser("install", help="install this machine's units, configs, certificates, launcher"),
+              sub.add_parser("check", help="say what is wrong with this machine's installation")):
+        q.add_argument("--simulator-address", default=SHIPPED_SIMULATOR, help="the simulator computer's lab address")
+        q.add_argument("--control-address", default=SHIPPED_CONTROL, help="the control computer's lab address")
+        if q is not c:
+            q.add_argument("--machine", required=True, choices=sorted(MACHINES))
+            q.add_argument("--prefix", type=Path, default=Path("/"), help="install root (default /)")
+    inst = sub.choices["install"]
+    inst.add_argument("--certs", type=Path, default=None, help="directory made by `orbitemu deploy certs`")
+    inst.add_argument("--python", default=sys.executable, help="interpreter of the orbitemu venv (default: this)")
+    inst.add_argument("--lab", default="default", help="lab file to start from (name in deploy/labs/ or path)")
+    sub.choices["check"].add_argument("--no-reach", action="store_true", help="do not try the other machine")
+    args = p.parse_args(argv)
+    report = Report()
+    try:
+        if args.what == "certs":
+            idents = certs_mod.lab_identities(["robot_1", "robot_2"], ["ft_1", "ft_2"], args.simulator_address,
+                                              args.control_address)
+            for crt in certs_mod.make_lab_certs(args.out, idents, args.days, args.force):
+                report.add("ok", str(crt))
+            report.add("ok", f"{args.out}/ca.key is the lab CA's key: keep it off the lab computers")
+        elif args.what == "install":
+            install(args.machine, args.prefix, args.simulator_address, args.control_address, args.certs,
+                    args.python, ROOT, args.lab, report)
+        else:
+            check(args.machine, args.prefix, report, reach=not args.no_reach)
+    except (OSError, RuntimeError, ValueError) as err:
+        print(f"orbitemu deploy {args.what}: {err}", file=sys.stderr)
+        return 2
+    return 1 if report.failed else 0
