@@ -340,6 +340,8 @@ def run_node_service(
         gc.collect()
         gc.freeze()
         problem = set_realtime(args.rt_priority)
+        if not args.rt_priority and os.sched_getscheduler(0) == os.SCHED_FIFO:
+            problem = lock_memory()  # real-time given by systemd (CPUSchedulingPolicy=fifo): lock memory too
         if problem:
             log.warning(problem)
         bus.announce()  # alive = built and about to tick (peers gate their start on it)
