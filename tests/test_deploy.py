@@ -43,7 +43,8 @@ def cert_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def _install(prefix: Path, cert_dir: Path, sim: str = SIM, ctl: str = CTL) -> Report:
     report = Report()
     for machine in MACHINES:
-        install(machine, prefix, sim, ctl, cert_dir, str(ROOT / ".venv/bin/python"), ROOT, "default", report)
+        install(machine, prefix, sim, ctl, cert_dir, str(ROOT / ".venv/bin/python"), ROOT, "default", report,
+                warm=False)  # the numba warm-up is the two-host test's (it runs the services)
     return report
 
 

@@ -131,7 +131,7 @@ def launcher_text(python: str, source: Path) -> str:
 
 
 def install(machine: str, prefix: Path, simulator: str, control: str, certs_dir: Path | None,
-            python: str, source: Path, lab: str, report: Report) -> None:
+            python: str, source: Path, lab: str, report: Report, warm: bool = True) -> None:
     """Install `machine`'s part of the deployment under `prefix` (idempotent)."""
     m = MACHINES[machine]
     etc = prefix / "etc/orbitemu"
@@ -171,8 +171,27 @@ def install(machine: str, prefix: Path, simulator: str, control: str, certs_dir:
                 report.add(state, str(dst))
     elif not (tls / "ca.crt").exists():
         report.add("warn", f"no certificates in {tls}: run `orbitemu deploy certs` and install with --certs DIR")
+    if warm:
+        warm_numba_cache(python, source, prefix / "var/cache/orbitemu/numba", report)
     if prefix.resolve() == Path("/"):
         _system_setup(tls, report)
+
+
+WARM = ("from services.core import attitude, vfdm_kernel; vfdm_kernel.warm_cache(); attitude.warm_cache(); "
+        "from services.controller.backends import sim; sim.warm_cache(); "
+        "from services.controller.ur10e import build_ur10e; from services.core.vfdm import VfdmSolver; "
+        "r = build_ur10e(); VfdmSolver(r.model, r.tcp_frame_id, r.limits)")
+
+
+def warm_numba_cache(python: str, source: Path, cache: Path, report: Report) -> None:
+    """Compile the numba kernels into the units' cache directory (NUMBA_CACHE_DIR) now, so the first start of a
+    controller or sensor does not compile them (seconds, or a minute on a busy machine, before READY=1)."""
+    cache.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache), "PYTHONPATH": str(source)}
+    r = subprocess.run([python, "-c", WARM], env=env, capture_output=True, text=True, timeout=600)
+    report.add("ok" if r.returncode == 0 else "warn",
+               f"numba kernels compiled into {cache}" if r.returncode == 0 else
+               f"numba warm-up failed: {r.stderr[-300:]}")
 
 
 def _system_setup(tls: Path, report: Report) -> None:
@@ -183,6 +202,9 @@ def _system_setup(tls: Path, report: Report) -> None:
         report.add("new" if r.returncode == 0 else "FAIL", f"user orbitemu {r.stderr.strip()}")
     for key in tls.glob("*.key"):
         shutil.chown(key, "root", "orbitemu")
+    for d in (Path("/var/cache/orbitemu"), Path("/var/lib/orbitemu")):
+        for sub in (d, *d.rglob("*")):
+            shutil.chown(sub, "orbitemu", "orbitemu")
     if Path("/run/systemd/system").exists():
         subprocess.run(["systemctl", "daemon-reload"], check=False)
         report.add("ok", "systemctl daemon-reload")
@@ -344,6 +366,7 @@ def main(argv: list[str] | None = None) -> int:
     inst.add_argument("--certs", type=Path, default=None, help="directory made by `orbitemu deploy certs`")
     inst.add_argument("--python", default=sys.executable, help="interpreter of the orbitemu venv (default: this)")
     inst.add_argument("--lab", default="default", help="lab file to start from (name in deploy/labs/ or path)")
+    inst.add_argument("--no-warm", action="store_true", help="do not compile the numba kernels into the cache now")
     sub.choices["check"].add_argument("--no-reach", action="store_true", help="do not try the other machine")
     args = p.parse_args(argv)
     report = Report()
@@ -356,7 +379,7 @@ def main(argv: list[str] | None = None) -> int:
             report.add("ok", f"{args.out}/ca.key is the lab CA's key: keep it off the lab computers")
         elif args.what == "install":
             install(args.machine, args.prefix, args.simulator_address, args.control_address, args.certs,
-                    args.python, ROOT, args.lab, report)
+                    args.python, ROOT, args.lab, report, warm=not args.no_warm)
         else:
             check(args.machine, args.prefix, report, reach=not args.no_reach)
     except (OSError, RuntimeError, ValueError) as err:

@@ -68,3 +68,17 @@ def working_directory(path: Path, instance: str = "") -> str:
     """The unit's `WorkingDirectory=` ("" if none)."""
     values = parse_unit(path).get("Service.WorkingDirectory", [])
     return expand(values[-1], instance) if values else ""
+
+
+def scheduling_prefix(path: Path, instance: str = "") -> list[str]:
+    """The unit's `CPUSchedulingPolicy=fifo`/`CPUSchedulingPriority=` and `Nice=` as a `chrt`/`nice` prefix:
+    what systemd applies to the process before exec, for running a unit's command line outside systemd."""
+    u = parse_unit(path)
+    out: list[str] = []
+    policy = (u.get("Service.CPUSchedulingPolicy") or [""])[-1]
+    if policy == "fifo":
+        out += ["chrt", "-f", expand((u.get("Service.CPUSchedulingPriority") or ["1"])[-1], instance)]
+    nice = (u.get("Service.Nice") or [""])[-1]
+    if nice:
+        out += ["nice", "-n", expand(nice, instance)]
+    return out

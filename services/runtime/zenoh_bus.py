@@ -55,6 +55,9 @@ def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
                    help="Zenoh endpoint to listen on (repeatable; default tcp/127.0.0.1:0)")
     g.add_argument("--zenoh-config", default="", metavar="FILE.json5",
                    help="Zenoh configuration file in Zenoh's own JSON5 format (flags override it)")
+    g.add_argument("--tls-certificate", default="", metavar="FILE.crt",
+                   help="this process's TLS identity certificate (its common name is its access-control identity)")
+    g.add_argument("--tls-key", default="", metavar="FILE.key", help="the private key of --tls-certificate")
 
 
 def options_from_args(args: argparse.Namespace, base: ZenohOptions | None = None) -> ZenohOptions:
@@ -66,8 +69,8 @@ def options_from_args(args: argparse.Namespace, base: ZenohOptions | None = None
         config_file=args.zenoh_config or base.config_file,
         lease_ms=base.lease_ms,
         mode=base.mode,
-        tls_certificate=base.tls_certificate,
-        tls_private_key=base.tls_private_key,
+        tls_certificate=getattr(args, "tls_certificate", "") or base.tls_certificate,
+        tls_private_key=getattr(args, "tls_key", "") or base.tls_private_key,
     )
 
 
