@@ -39,6 +39,7 @@ import viser
 import zenoh
 
 from dashboard import mapping as mp
+from dashboard.access import AuthProxy, check_hash, connected_text, is_loopback
 from dashboard.estop import EStopLatch
 from services.core.frames import se3
 from services.interfaces import codec
@@ -930,15 +931,39 @@ def options_from(args: argparse.Namespace) -> Options:
                    expect_recorder=args.expect_recorder, stale_after_s=args.stale_after_s)
 
 
-def watch_render_loop(app: Dashboard, stop: threading.Event, notify: SdNotify) -> None:
+def watch_render_loop(app: Dashboard, stop: threading.Event, notify: SdNotify,
+                      every: Callable[[], None] | None = None) -> None:
     """Until `stop`: feed systemd's watchdog while the render loop makes progress (its frame count grows), so a
-    hung render loop stops the pings and systemd restarts the dashboard."""
+    hung render loop stops the pings and systemd restarts the dashboard; `every` runs each period too."""
     frames = -1
     period = max(0.05, min(1.0, notify.watchdog_s / 4)) if notify.watchdog_s else 0.5
     while not stop.wait(period):
         if app.frames != frames:
             frames = app.frames
             notify.ping()
+        if every is not None:
+            try:
+                every()
+            except Exception:  # the access panel must never stop the watchdog
+                log.exception("access panel update failed")
+
+
+def exposure(args: argparse.Namespace, options: dict[str, Any], opts: Options) -> tuple[str, int, str | None]:
+    """(host, port, password hash or None) from the flags over the config's [options] host/port/password_hash.
+    A non-loopback host without a password hash is refused: anyone on the lab network could operate the lab."""
+    unknown = set(options) - {"host", "port", "password_hash"}
+    if unknown:
+        raise ValueError(f"[options]: unknown key(s) {', '.join(sorted(unknown))} (allowed: host, port, password_hash)")
+    host = opts.host if opts.host != "127.0.0.1" else str(options.get("host", opts.host))
+    port = opts.port if opts.port != 8080 else int(options.get("port", opts.port))
+    stored = options.get("password_hash")
+    if is_loopback(host):
+        return host, port, None
+    if not stored:
+        raise ValueError(f"binding the dashboard to {host} (not loopback) needs a password: set [options] "
+                         "password_hash from `orbitemu deploy dashboard-password` (docs/dashboard.md)")
+    check_hash(str(stored))
+    return host, port, str(stored)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -973,8 +998,21 @@ def main(argv: list[str] | None = None) -> int:
     notify = SdNotify()
     server: viser.ViserServer | None = None
     app: Dashboard | None = None
+    proxy: AuthProxy | None = None
     try:
-        server = viser.ViserServer(host=opts.host, port=opts.port, label="orbitemu", verbose=False)
+        host, port, password_hash = exposure(args, cfg.options, opts)
+    except ValueError as err:
+        log.error("cannot start", extra={"error": str(err)})
+        bus.close()
+        return 2
+    try:
+        # on the lab network viser listens on loopback only, behind the password gate (dashboard/access.py)
+        server = viser.ViserServer(host=host if password_hash is None else "127.0.0.1",
+                                   port=port if password_hash is None else 0, label="orbitemu", verbose=False)
+        if password_hash is not None:
+            proxy = AuthProxy(host, port, server.get_port(), password_hash)
+            proxy.start()
+        opts = Options(**{**opts.__dict__, "host": host})
         server.scene.set_up_direction("+z")
         if not opts.env_map:
             server.scene.configure_environment_map(hdri=None)
@@ -987,12 +1025,14 @@ def main(argv: list[str] | None = None) -> int:
             log.error("cannot start", extra={"error": str(err).strip('"')})
             return 2
         app.start()
-        port = server.get_port()
+        port = server.get_port() if proxy is None else proxy.port
+        access = server.gui.add_markdown(connected_text(proxy, len(server.get_clients())))
         shown_host = "127.0.0.1" if opts.host in ("0.0.0.0", "127.0.0.1", "localhost") else opts.host
         print(f"dashboard: http://{shown_host}:{port}", flush=True)
         log.info("serving", extra={"url": f"http://{shown_host}:{port}", "bind": opts.host, "scenario": scenario})
         notify.ready(f"serving http://{shown_host}:{port}")
-        watch_render_loop(app, stop, notify)
+        watch_render_loop(app, stop, notify, lambda: setattr(
+            access, "content", connected_text(proxy, len(server.get_clients()))))  # type: ignore[union-attr]
         notify.stopping()
         return 0
     except Exception:
@@ -1001,6 +1041,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if app is not None:
             app.close()
+        if proxy is not None:
+            proxy.stop()
         if server is not None:
             server.stop()
         bus.close()

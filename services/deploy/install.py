@@ -368,7 +368,21 @@ def main(argv: list[str] | None = None) -> int:
     inst.add_argument("--lab", default="default", help="lab file to start from (name in deploy/labs/ or path)")
     inst.add_argument("--no-warm", action="store_true", help="do not compile the numba kernels into the cache now")
     sub.choices["check"].add_argument("--no-reach", action="store_true", help="do not try the other machine")
+    pw = sub.add_parser("dashboard-password", help="hash a dashboard password for dashboard.toml [options]")
+    pw.add_argument("--stdin", action="store_true", help="read the password from stdin instead of prompting")
     args = p.parse_args(argv)
+    if args.what == "dashboard-password":
+        import getpass
+
+        from dashboard.access import hash_password
+
+        password = sys.stdin.readline().rstrip("\n") if args.stdin else getpass.getpass("dashboard password: ")
+        try:
+            print(f'password_hash = "{hash_password(password)}"')
+        except ValueError as err:
+            print(f"orbitemu deploy dashboard-password: {err}", file=sys.stderr)
+            return 2
+        return 0
     report = Report()
     try:
         if args.what == "certs":
