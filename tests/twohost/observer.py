@@ -9,6 +9,7 @@ satellite states the fields the test reads (mode, hold reason, joints; run state
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import signal
 import sys
@@ -29,6 +30,8 @@ def main() -> int:
     add_zenoh_args(p)
     p.add_argument("--out", required=True)
     p.add_argument("--key", action="append", default=None, help="key expression to observe (default emu/**)")
+    p.add_argument("--downsample-hz", type=float, default=0.0,
+                   help="Zenoh's own ingress downsampling of every observed key (0 = none): a light observer")
     args = p.parse_args()
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -60,7 +63,12 @@ def main() -> int:
         with lock:
             lines.append(json.dumps(rec))
 
-    with zenoh.open(make_config(options_from_args(args))) as session, open(args.out, "a") as out:
+    opts = options_from_args(args)
+    if args.downsample_hz > 0:
+        rules = [{"key_expr": k, "freq": args.downsample_hz} for k in args.key or ["emu/**"]]
+        opts = dataclasses.replace(opts, extra={"downsampling": json.dumps(
+            [{"id": "observer", "flows": ["ingress"], "messages": ["put"], "rules": rules}])})
+    with zenoh.open(make_config(opts)) as session, open(args.out, "a") as out:
         for key in args.key or ["emu/**"]:
             session.declare_subscriber(key, on_sample)
         session.liveliness().declare_subscriber("emu/alive/**", on_alive, history=True)
