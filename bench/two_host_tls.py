@@ -88,7 +88,21 @@ def run_variant(hosts: TwoHosts, prefix: Path, cdir: Path, seconds: float, realt
             s = obs.last(K.sat_state("sat1"))
             return float(s["st"]) if s is not None and s["run"] == "running" else -1.0
 
-        wait_until(lambda: scenario_time() >= seconds, 120 + seconds * 3, f"scenario time {seconds} s")
+        resumes = [0.0]
+
+        def progressed() -> bool:
+            # a run paused by a lost peer (a lease expired on a saturated machine) is resumed by this operator:
+            # the latency is measured while running, the pauses are counted and reported
+            s = obs.last(K.sat_state("sat1"))
+            if s is not None and s["run"] == "paused" and time.monotonic() - resumes[-1] > 3.0:
+                resumes.append(time.monotonic())
+                if tls:
+                    lab.ctl("resume")
+                else:
+                    _plain_ctl(lab, hosts, "resume")
+            return scenario_time() >= seconds
+
+        wait_until(progressed, 300 + seconds * 5, f"scenario time {seconds} s")
         t1 = time.time_ns()
         crashed = lab.crashed()
         codes = lab.stop_all()
@@ -113,22 +127,23 @@ def run_variant(hosts: TwoHosts, prefix: Path, cdir: Path, seconds: float, realt
         cycles = st[-1].cycles - st[0].cycles if len(st) > 1 else 0
         misses = st[-1].deadline_misses - st[0].deadline_misses if len(st) > 1 else 0
         a = np.array(lat) * 1e3
-        out[robot] = {"n": float(a.size), "median_ms": float(np.median(a)), "p90_ms": float(np.percentile(a, 90)),
+        out[robot] = {"resumes": float(len(resumes) - 1),
+                      "n": float(a.size), "median_ms": float(np.median(a)), "p90_ms": float(np.percentile(a, 90)),
                       "p99_ms": float(np.percentile(a, 99)), "misses_pct": 100.0 * misses / max(cycles, 1),
                       "cycles": float(cycles)}
     return out
 
 
-def _plain_start(lab: Lab, hosts: TwoHosts) -> None:
+def _plain_ctl(lab: Lab, hosts: TwoHosts, cmd: str) -> bool:
     etc = lab.prefix / "etc/orbitemu"
     launcher = str(lab.prefix / "opt/orbitemu/bin/orbitemu")
+    rc, _ = lab.run("simulator", [launcher, "ctl", "--zenoh-config", str(etc / "zenoh/simulator-pc.json5"),
+                                  "--listen", f"tcp/{hosts.sim_addr}:0", "--timeout", "3", cmd])
+    return rc == 0
 
-    def attempt() -> bool:
-        rc, _ = lab.run("simulator", [launcher, "ctl", "--zenoh-config", str(etc / "zenoh/simulator-pc.json5"),
-                                      "--listen", f"tcp/{hosts.sim_addr}:0", "--timeout", "3", "start"])
-        return rc == 0
 
-    wait_until(attempt, 60, "ctl start (plain)", poll_s=0.3)
+def _plain_start(lab: Lab, hosts: TwoHosts) -> None:
+    wait_until(lambda: _plain_ctl(lab, hosts, "start"), 60, "ctl start (plain)", poll_s=0.3)
 
 
 def main() -> int:
@@ -165,12 +180,12 @@ def main() -> int:
         hosts.close()
     print(f"\nF/T sample -> set-point latency and controller deadline misses, two hosts (veth), "
           f"{args.seconds:g} s of collision per run, {'SCHED_FIFO' if args.realtime else 'normal scheduling'}:")
-    print("| variant | round | robot | samples | median | p90 | p99 | deadline misses |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| variant | round | robot | samples | median | p90 | p99 | deadline misses | lost-peer pauses |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for name, rnd, res in results:
         for robot, r in res.items():
             print(f"| {name} | {rnd} | {robot} | {int(r['n'])} | {r['median_ms']:.2f} ms | {r['p90_ms']:.2f} ms | "
-                  f"{r['p99_ms']:.2f} ms | {r['misses_pct']:.2f} % of {int(r['cycles'])} |")
+                  f"{r['p99_ms']:.2f} ms | {r['misses_pct']:.2f} % of {int(r['cycles'])} | {int(r['resumes'])} |")
     for metric in ("p99_ms", "misses_pct"):
         for name in ("tls", "plain"):
             vals = [r[metric] for n, _, res in results if n == name for r in res.values()]
