@@ -13,7 +13,6 @@ import os
 import shutil
 import signal
 import subprocess
-import time
 from pathlib import Path
 
 import pytest
@@ -329,10 +328,28 @@ def test_recorder_started_by_its_unit_records_the_ods(tmp_path: Path) -> None:
             with open(logs[inst], "wb") as out:
                 procs.append(subprocess.Popen(exec_start(unit, i), stdout=out, stderr=subprocess.STDOUT, env=env,
                                               cwd=working_directory(unit, i) or None, start_new_session=True))
-        wait_until(lambda: "peer_identity=ods" in logs["orbitemu-recorder.service"].read_text(), 60,
+        wait_until(lambda: "peer_identity=ods" in logs["orbitemu-recorder.service"].read_text(), 120,
                    "the recorder's mutually authenticated link to the ods")
-        wait_until(lambda: "msg=started" in logs["orbitemu-ods.service"].read_text(), 60, "the ods to start")
-        time.sleep(1.5)  # three status periods of the ODS on the recording (status every 0.5 s)
+        # watch as the operator (the recorder's own status says how much it wrote): 500 messages written after
+        # the first satellite state seen
+        etc = p / "etc/orbitemu"
+        seen: dict[str, int] = {}
+
+        def on_sample(x: zenoh.Sample) -> None:
+            k = str(x.key_expr)
+            if k == "emu/sat/sat1/state":
+                seen.setdefault("sat", 1)
+            elif k == "emu/status/recorder/recorder":
+                written = int(json.loads(x.payload.to_bytes())["details"]["written"])
+                if "sat" in seen:
+                    seen.setdefault("base", written)
+                    seen["written"] = written - seen["base"]
+
+        with zenoh.open(make_config(ZenohOptions(
+                config_file=str(etc / "zenoh/simulator-pc.json5"), listen=(f"tls/{sim}:0",),
+                tls_certificate=str(etc / "tls/operator.crt"), tls_private_key=str(etc / "tls/operator.key")))) as s:
+            s.declare_subscriber("emu/**", on_sample)
+            wait_until(lambda: seen.get("written", 0) >= 500, 120, "the recorder writing the ODS's messages")
     finally:
         for pr in procs:
             if pr.poll() is None:
