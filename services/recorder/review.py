@@ -1,10 +1,13 @@
-"""`orbitemu review RUN.mcap [--out DIR] [--csv] [--recover]`: the paper's figures and a metrics table.
+"""`orbitemu review RUN.mcap [--out DIR] [--csv] [--recover] [--against TWIN.mcap]`: the paper's figures and a
+metrics table.
 
 Figures (PNG, matplotlib Agg), every satellite of the recording:
 - `forces.png` — contact force per satellite in R (paper Figs. 6 top and 8);
 - `velocity.png` — desired (ODS) vs actual (robot TCP) velocity in R (Fig. 9);
 - `position.png` — desired vs actual position in R (Fig. 10);
-- `isochronous_error.png` — actual − desired at equal time stamps, per axis and norm (Fig. 11).
+- `isochronous_error.png` — actual − desired at equal time stamps, per axis and norm (Fig. 11);
+- `attitude.png` — rotation isochronous error and angular velocity desired vs actual (attitude, eqs. 4–7).
+`--against TWIN.mcap` adds the run-vs-twin overlays and difference table (services.recorder.against).
 Spans where a robot held position are shaded. The metrics (services.recorder.metrics) are printed and saved as
 `metrics.csv` (flat table, with the simulation's own numbers beside them when the recording carries the
 `orbitemu.simulate_metrics` metadata) and `metrics.json` (everything). `--csv` writes every channel as a tidy
@@ -24,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from services.interfaces import messages as m
 from services.recorder import metrics as mt
 from services.recorder.reading import Recording, RecordingTruncatedWarning, load_recording
 from services.recorder.recover import is_complete, recover
@@ -139,6 +143,54 @@ def figures(inputs: mt.MetricsInputs, res: mt.RunMetrics, out: Path) -> list[Pat
     return written
 
 
+def attitude_figure(rec: Recording, out: Path) -> tuple[Path, dict[str, float]]:
+    """`attitude.png`: per satellite, the rotation isochronous error (actual TCP orientation against the ODS's,
+    per axis and norm) and the angular velocity desired (ODS) vs actual (robot TCP) in R; returns the figure's
+    path and the attitude metrics (`services.recorder.attitude_metrics`)."""
+    from services.recorder import attitude_metrics as am
+
+    items = [(c.key, msg, int(ln)) for c in rec.channels.values()
+             if c.typ in (m.SatelliteState, m.RobotState) for msg, ln in zip(c.messages, c.log_ns, strict=True)]
+    sats, robots = am.attitude_series(items, rec.t0_ns)
+    plt = _plt()
+    names = sorted(sats)
+    n = max(1, len(names))
+    colors = ("tab:blue", "tab:orange", "tab:green")
+    fig, axs = plt.subplots(4, n, figsize=(5.5 * n, 9), squeeze=False, sharex=True)
+    for j, sat in enumerate(names):
+        rid = next((k for k, r in sorted(robots.items()) if r.sat_id == sat), None)
+        axs[0, j].set_title(f"{sat}: rotation isochronous error and angular velocity in R")
+        axs[0, j].set_ylabel("error [deg]")
+        for ax in axs[:, j]:
+            ax.grid(alpha=0.3)
+        axs[-1, j].set_xlabel("time [s]")
+        if rid is None:
+            s = sats[sat]
+            for i, a in enumerate(AXES):
+                axs[i + 1, j].plot(s.t_s, s.angular_velocity_radps[:, i], color="tab:blue", lw=1.2,
+                                   label="desired (ODS)")
+                axs[i + 1, j].set_ylabel(f"ω{a} [rad/s]")
+            axs[0, j].text(0.5, 0.5, "no robot tracks this satellite", transform=axs[0, j].transAxes, ha="center")
+            continue
+        err = am.rotation_error(sats[sat], robots[rid])
+        for i, a in enumerate(AXES):
+            axs[0, j].plot(err.t_s, np.degrees(err.rotation_error_rad[:, i]), color=colors[i], lw=0.8, label=f"e{a}")
+            axs[i + 1, j].plot(err.t_s, err.desired_angular_velocity_radps[:, i], color="tab:blue", lw=1.2,
+                               label="desired (ODS)")
+            axs[i + 1, j].plot(err.t_s, err.actual_angular_velocity_radps[:, i], color="tab:orange", lw=0.8,
+                               ls="--", label=f"actual ({rid})")
+            axs[i + 1, j].set_ylabel(f"ω{a} [rad/s]")
+        axs[0, j].plot(err.t_s, np.degrees(np.linalg.norm(err.rotation_error_rad, axis=1)), color="k", lw=1.2,
+                       label="|e|")
+        axs[0, j].legend(loc="upper right", fontsize=8)
+        axs[1, j].legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    path = out / "attitude.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path, am.attitude_metrics(sats, robots)
+
+
 def simulate_comparison(rec: Recording, flat: dict[str, float]) -> dict[str, tuple[float, float, bool]]:
     """key → (review value, simulate value, equal within `SIMULATE_MATCH_RTOL`) for the keys both have."""
     sim = rec.metadata.get(SIMULATE_METRICS_METADATA, {})
@@ -177,8 +229,11 @@ def export_csv(rec: Recording, out: Path) -> list[Path]:
 
 
 def review(path: str | Path, out: str | Path | None = None, export: bool = False,
-           impact_threshold_n: float = mt.IMPACT_THRESHOLD_N, quiet: bool = False) -> dict[str, Any]:
-    """Read, compute, plot and save; returns the JSON-ready summary (also written to `metrics.json`)."""
+           impact_threshold_n: float = mt.IMPACT_THRESHOLD_N, quiet: bool = False,
+           against: str | Path | None = None) -> dict[str, Any]:
+    """Read, compute, plot and save; returns the JSON-ready summary (also written to `metrics.json`).
+
+    `against`: a twin recording (`services.recorder.against`): overlay figures and the difference table too."""
     src = Path(path)
     outdir = Path(out) if out else src.with_name(src.stem + "_review")
     outdir.mkdir(parents=True, exist_ok=True)
@@ -193,6 +248,9 @@ def review(path: str | Path, out: str | Path | None = None, export: bool = False
     flat = res.flat()
     comparison = simulate_comparison(rec, flat)
     pngs = figures(inputs, res, outdir)
+    att_png, att_flat = attitude_figure(rec, outdir)
+    pngs.append(att_png)
+    flat.update(att_flat)
     with open(outdir / "metrics.csv", "w", newline="") as f:
         wr = csv.writer(f)
         wr.writerow(["metric", "value", "simulate", "match"])
@@ -211,11 +269,32 @@ def review(path: str | Path, out: str | Path | None = None, export: bool = False
     }
     if export:
         summary["csv"] = [str(p) for p in export_csv(rec, outdir / "channels")]
+    if against is not None:
+        summary["against"] = _against(rec, inputs, res, flat, Path(against), outdir, impact_threshold_n, quiet)
     (outdir / "metrics.json").write_text(json.dumps(mt._clean(summary), indent=2))
     if not quiet:
         print_table(flat, comparison, res)
         print(f"\nfigures, metrics.csv and metrics.json in {outdir}")
     return summary
+
+
+def _against(rec: Recording, inputs: mt.MetricsInputs, res: mt.RunMetrics, flat: dict[str, float], twin_path: Path,
+             outdir: Path, impact_threshold_n: float, quiet: bool) -> dict[str, Any]:
+    """`--against TWIN`: the run against its twin (services.recorder.against); table and figures in `outdir`."""
+    from services.recorder import against as ag
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RecordingTruncatedWarning)
+        twin_rec = load_recording(twin_path)
+    run = ag.run_view(rec, str(rec.paths[0]), inputs, res, flat)
+    twin = ag.run_view(twin_rec, str(twin_path), impact_threshold_n=impact_threshold_n)
+    rows = ag.difference_table(run, twin)
+    ag.write_csv(rows, outdir / "against.csv")
+    pngs = ag.figures(run, twin, outdir)
+    if not quiet:
+        ag.print_rows(rows, run.name, twin.name)
+    return {"twin": str(twin_path), "figures": [str(p) for p in pngs],
+            "rows": {r.quantity: {"run": r.run, "twin": r.twin, "difference": r.difference} for r in rows}}
 
 
 def print_table(flat: dict[str, float], comparison: dict[str, tuple[float, float, bool]], res: mt.RunMetrics) -> None:
@@ -245,7 +324,13 @@ def main(argv: list[str] | None = None) -> int:
                    help="repair parts cut short (kept as *.truncated), then review; with no other work: repair only")
     p.add_argument("--impact-threshold-n", type=float, default=mt.IMPACT_THRESHOLD_N,
                    help=f"contact force norm that starts an impact [N] (default {mt.IMPACT_THRESHOLD_N})")
+    p.add_argument("--against", default="", metavar="TWIN.mcap",
+                   help="compare with a twin recording (live vs simulate, or two runs): overlay figures and a "
+                        "difference table aligned by scenario time (against.csv)")
     args = p.parse_args(argv)
+    if args.against and not recording_parts(args.against):
+        print(f"orbitemu review: {args.against}: no such recording", file=sys.stderr)
+        return 2
     parts = recording_parts(args.recording)
     if not parts:
         print(f"orbitemu review: {args.recording}: no such recording", file=sys.stderr)
@@ -257,7 +342,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"recovered {part}: {rep.messages} messages, {rep.lost_bytes} bytes of tail lost "
                       f"(original kept as {part.name}.truncated)")
     try:
-        review(args.recording, args.out or None, export=args.csv, impact_threshold_n=args.impact_threshold_n)
+        review(args.recording, args.out or None, export=args.csv, impact_threshold_n=args.impact_threshold_n,
+               against=args.against or None)
     except (OSError, ValueError) as err:
         print(f"orbitemu review: {err}", file=sys.stderr)
         return 1
