@@ -20,6 +20,8 @@ import numpy as np
 import pinocchio as pin
 
 from services.controller.ur10e import Ur10eModel
+from services.core import feedforward as ff
+from services.core.feedforward import ServoModel
 from services.core.finite import all_finite
 from services.core.ik import IKGains, IKSolver
 from services.core.ik_baselines import BaselineParams, BaselineSolver
@@ -49,12 +51,16 @@ class Target:
         base_T_tcp: desired TCP pose.
         linear_velocity_base: TCP linear velocity [m/s], shape (3,).
         angular_velocity_base: TCP angular velocity in base axes [rad/s], shape (3,).
+        linear_acceleration_base, angular_acceleration_base: [m/s², rad/s², base axes] for the predicted
+            feed-forward (`ControllerParams.servo_model`); None = constant velocity.
     """
 
     stamp_s: float
     base_T_tcp: pin.SE3
     linear_velocity_base: np.ndarray = field(default_factory=lambda: np.zeros(3))
     angular_velocity_base: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    linear_acceleration_base: np.ndarray | None = None
+    angular_acceleration_base: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -70,6 +76,9 @@ class ControllerParams:
             (lookahead 0.1 s + 1/gain) plus ≈ 2 cycles of solver/transport delay.
         max_extrapolation_s: cap on the total extrapolation (age + feed-forward) [s].
         hold_deceleration_scale: fraction of the joint acceleration limits used when stopping [-].
+        servo_model: the identified servo lag model (`orbitemu identify`, lab file `[robot.servo]`): when set,
+            the *predicted* feed-forward replaces the extrapolation by ``feedforward_s`` (services.core.
+            feedforward: prediction to now, servo inverse, VFDM convergence); None = extrapolation (default).
     """
 
     cycle_s: float = 0.002
@@ -79,6 +88,7 @@ class ControllerParams:
     feedforward_s: float = 0.1073
     max_extrapolation_s: float = 0.3
     hold_deceleration_scale: float = 1.0
+    servo_model: ServoModel | None = None
 
 
 @dataclass(frozen=True)
@@ -150,6 +160,19 @@ class ControllerCore:
             model.model, solver.virtual.model, model.tcp_frame_id, solver.virtual.tcp_frame_id
         ):
             self._solver_kinematics = solver.kinematics_at
+        self._k_conv = (1.0, 1.0)
+        self._update_convergence()
+
+    def _update_convergence(self) -> None:
+        """Convergence gains 1/(1 − ρ) of the paper-variant VFDM for its current gains (services.core.feedforward,
+        item 3); (1, 1) for other solvers (their own convergence is not this model's)."""
+        s = self.solver
+        if not (isinstance(s, VfdmSolver) and s.params.variant == "paper"):
+            self._k_conv = (1.0, 1.0)
+            return
+        g, dt = s.gains, float(s.params.internal_dt_s)  # type: ignore[arg-type]
+        self._k_conv = (ff.convergence_gain(ff.residual_fraction(g.p_translation, g.error_scale, dt, g.iterations)),
+                        ff.convergence_gain(ff.residual_fraction(g.p_rotation, g.error_scale, dt, g.iterations)))
 
     # -- public helpers ------------------------------------------------------------------------------------
     @property
@@ -159,7 +182,9 @@ class ControllerCore:
 
     def set_gains(self, gains: IKGains | None = None, **changes: float) -> IKGains:
         """Change the solver's gains live (P, D, error scale, iterations)."""
-        return self.solver.set_gains(gains, **changes)
+        out = self.solver.set_gains(gains, **changes)
+        self._update_convergence()
+        return out
 
     @property
     def estop_latched(self) -> bool:
@@ -211,11 +236,13 @@ class ControllerCore:
         estop: bool,
         protective_stop: bool = False,
         hold: str = "",
+        dq_measured: np.ndarray | None = None,
     ) -> ControlOutput:
         """One control cycle at time ``now_s`` [s] from the measured joints [rad].
 
         ``hold``: a reason to hold from outside the controller (e.g. "paused": the scenario clock is stopped);
-        empty to track.
+        empty to track. ``dq_measured``: the measured joint velocities [rad/s], for the K_D term of the paper
+        variant (ė = target velocity − measured TCP velocity; ignored while K_D = 0).
         """
         q_meas = np.asarray(q_measured, dtype=float)
         meas_finite = all_finite(q_meas)
@@ -242,8 +269,13 @@ class ControllerCore:
             return self._hold("stale_target", None, f"target age {age_s:.3f} s > {self.params.stale_timeout_s} s")
         if not _target_finite(target):
             return self._hold("solver_fault", None, "non-finite target")
-        horizon = min(age_s + self.params.feedforward_s, self.params.max_extrapolation_s)
-        tracked = extrapolate_target(target, horizon)
+        servo = self.params.servo_model
+        if servo is None:
+            horizon = min(age_s + self.params.feedforward_s, self.params.max_extrapolation_s)
+            tracked = extrapolate_target(target, horizon)
+            v_pred, w_pred = target.linear_velocity_base, target.angular_velocity_base
+        else:
+            tracked, v_pred, w_pred = self._predicted_command(target, age_s, servo)
         p = tracked.translation
         if _outside_box(p, self._ws_min_f, self._ws_max_f):
             return self._hold(
@@ -253,7 +285,11 @@ class ControllerCore:
             if float(np.max(np.abs(self._dq_cmd))) > 0.0:
                 return self._hold(self._last_reason, tracked, "stopping before resuming", q_meas)
             self.solver.reset(self._q_cmd)
-        result = self.solver.solve(q_meas, tracked, self.params.cycle_s)
+        goal = self._solver_goal(tracked, q_meas, v_pred, w_pred, dq_measured, servo is not None)
+        if servo is not None and isinstance(self.solver, VfdmSolver):
+            result = self.solver.solve(q_meas, goal, self.params.cycle_s, moving_target=True)
+        else:
+            result = self.solver.solve(q_meas, goal, self.params.cycle_s)
         if not result.finite:
             return self._hold("solver_fault", tracked, result.message, q_meas)
         if result.joint_limit_clamped:
@@ -276,6 +312,53 @@ class ControllerCore:
             estop_latched=False,
             message=result.message,
         )
+
+    def _predicted_command(
+        self, target: Target, age_s: float, servo: ServoModel
+    ) -> tuple[pin.SE3, np.ndarray, np.ndarray]:
+        """The predicted feed-forward's command (services.core.feedforward items 1–2): the target predicted to
+        now at constant acceleration, then the servo inverse; returns it with the predicted velocities."""
+        M = target.base_T_tcp
+        zero = np.zeros(3)
+        a = target.linear_acceleration_base if target.linear_acceleration_base is not None else zero
+        alpha = target.angular_acceleration_base if target.angular_acceleration_base is not None else zero
+        h = min(max(age_s, 0.0), self.params.max_extrapolation_s)
+        p, R, v, w = ff.predict(M.translation, M.rotation, np.asarray(target.linear_velocity_base, float),
+                                np.asarray(target.angular_velocity_base, float), np.asarray(a, float),
+                                np.asarray(alpha, float), h)
+        return ff.servo_command(p, R, v, w, a, alpha, servo), v, w
+
+    def _solver_goal(self, cmd: pin.SE3, q_meas: np.ndarray, v: np.ndarray, w: np.ndarray,
+                     dq_measured: np.ndarray | None, converge: bool) -> pin.SE3:
+        """What the solver is handed for the command `cmd`: with K_D > 0 in the paper variant, `cmd` shifted by
+        (K_D/K_P)·ė, ė = target velocity − measured TCP velocity (Eq. 13's D term: the VFDM then settles where
+        K_P·e + K_D·ė = 0); with `converge` (the predicted feed-forward) the VFDM's error scaled by its
+        convergence gains (feedforward item 3). `cmd` itself when neither applies (the default)."""
+        k_t, k_r = self._k_conv if converge else (1.0, 1.0)
+        g = self.solver.gains
+        use_d = (dq_measured is not None and isinstance(self.solver, VfdmSolver)
+                 and self.solver.params.variant == "paper" and (g.d_translation > 0.0 or g.d_rotation > 0.0))
+        if k_t == 1.0 and k_r == 1.0 and not use_d:
+            return cmd
+        pin.framesForwardKinematics(self.model.model, self._data, q_meas)
+        Mm = self._data.oMf[self.model.tcp_frame_id]
+        p_meas, R_meas = Mm.translation.copy(), Mm.rotation.copy()
+        if use_d:
+            cmd = self._d_shift(cmd, q_meas, np.asarray(dq_measured, float), np.asarray(v, float),
+                                np.asarray(w, float))
+        return ff.convergence_target(cmd, p_meas, R_meas, k_t, k_r)
+
+    def _d_shift(self, cmd: pin.SE3, q: np.ndarray, dq: np.ndarray, v: np.ndarray, w: np.ndarray) -> pin.SE3:
+        """Eq. (13)'s D term for the paper variant as a shift of the target by (K_D/K_P)·ė (per part; a part with
+        K_P = 0 gets none)."""
+        g = self.solver.gains
+        J = pin.computeFrameJacobian(self.model.model, self._data, q, self.model.tcp_frame_id,
+                                     pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+        tw = J @ dq
+        de_p, de_r = v - tw[:3], w - tw[3:]
+        kt = g.d_translation / g.p_translation if g.p_translation > 0.0 else 0.0
+        kr = g.d_rotation / g.p_rotation if g.p_rotation > 0.0 else 0.0
+        return pin.SE3(pin.exp3(kr * de_r) @ cmd.rotation, cmd.translation + kt * de_p)
 
     def _hold(
         self, reason: str, tracked: pin.SE3 | None, message: str, q_meas: np.ndarray | None = None

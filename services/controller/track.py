@@ -1,7 +1,8 @@
 """``orbitemu track TRAJECTORY.csv --solver vfdm|pinv|dls|transpose --out RESULT.csv``: offline tracking with the sim.
 
 Input CSV (base frame): columns ``t,x,y,z,qx,qy,qz,qw`` [s, m, quaternion xyzw]; optional ``vx,vy,vz,wx,wy,wz``
-[m/s, rad/s, base axes] (else velocities are finite differences of the waypoints). Initial joints from ``--q0`` or a
+[m/s, rad/s, base axes] (else velocities are finite differences of the waypoints); optional ``ax,ay,az,alx,aly,alz``
+[m/s², rad/s², base axes] for the predicted feed-forward (else zero). Initial joints from ``--q0`` or a
 header comment ``# q0: a,b,c,d,e,f`` [rad]. Waypoints are sample-and-hold targets (as the ODS publishes them); the
 controller extrapolates them with their velocity (latency feed-forward) and drives the simulated UR10e at 500 Hz.
 
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,9 +25,12 @@ import pinocchio as pin
 from services.controller.backends.sim import SimRobot, SimRobotParams
 from services.controller.core import ControllerCore, ControllerParams, Target, make_solver
 from services.controller.ur10e import Ur10eModel, build_ur10e
+from services.core.feedforward import ServoModel
+from services.interfaces.lab import load_lab
 
 REQUIRED_COLUMNS = ("t", "x", "y", "z", "qx", "qy", "qz", "qw")
 VELOCITY_COLUMNS = ("vx", "vy", "vz", "wx", "wy", "wz")
+ACCELERATION_COLUMNS = ("ax", "ay", "az", "alx", "aly", "alz")
 SOLVERS = ("vfdm", "pinv", "dls", "transpose")
 
 
@@ -50,6 +55,8 @@ class Trajectory:
     linear_velocity: np.ndarray
     angular_velocity: np.ndarray
     q0: np.ndarray | None = None
+    linear_acceleration: np.ndarray | None = None
+    angular_acceleration: np.ndarray | None = None
 
     def waypoint_index(self, t: float) -> int:
         """Index of the latest waypoint with time ≤ t (0 before the first)."""
@@ -139,7 +146,11 @@ def read_trajectory(path: Path) -> Trajectory:
             ang[k] = pin.log3(poses[k + 1].rotation @ poses[k].rotation.T) / dt
         if len(t) > 1:
             lin[-1], ang[-1] = 0.0, 0.0  # the trajectory ends: hold the last pose
-    return Trajectory(t, poses, lin, ang, q0)
+    acc_lin = acc_ang = None
+    if all(c in header for c in ACCELERATION_COLUMNS):
+        acc_lin = data[:, [idx[c] for c in ACCELERATION_COLUMNS[:3]]]
+        acc_ang = data[:, [idx[c] for c in ACCELERATION_COLUMNS[3:]]]
+    return Trajectory(t, poses, lin, ang, q0, acc_lin, acc_ang)
 
 
 @dataclass(frozen=True)
@@ -184,10 +195,12 @@ def simulate_tracking(
         i = traj.waypoint_index(now)
         v = traj.linear_velocity[i] if use_velocity else np.zeros(3)
         w = traj.angular_velocity[i] if use_velocity else np.zeros(3)
-        target = Target(float(traj.t_s[i]), traj.poses[i], v, w)
+        a = traj.linear_acceleration[i] if use_velocity and traj.linear_acceleration is not None else None
+        al = traj.angular_acceleration[i] if use_velocity and traj.angular_acceleration is not None else None
+        target = Target(float(traj.t_s[i]), traj.poses[i], v, w, a, al)
         meas = robot.read()
         start = clock() if callable(clock) else 0.0
-        out = core.update(now, meas.q, target, estop=False, protective_stop=meas.protective_stop)
+        out = core.update(now, meas.q, target, estop=False, protective_stop=meas.protective_stop, dq_measured=meas.dq)
         rows["solve_time_s"].append((clock() - start) if callable(clock) else 0.0)
         robot.send(out.q_cmd, out.dq_cmd, dt)
         q_act = robot.read().q
@@ -255,7 +268,50 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--feedforward-s", type=float, default=None, help="latency feed-forward horizon [s]")
     p.add_argument("--no-velocity", action="store_true", help="ignore waypoint velocities (no extrapolation)")
     p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    p.add_argument("--servo-model", metavar="LAG_S[,LAG2_S2]",
+                   help="predicted feed-forward with this servo lag model (services.core.feedforward)")
+    p.add_argument("--lab", help="lab file: with --robot, the predicted feed-forward with the robot's identified "
+                                 "servo model ([robot.servo], `orbitemu identify`) and its servoJ settings for the sim")
+    p.add_argument("--robot", help="robot id in --lab")
+    p.add_argument("--sim-lookahead-s", type=float, default=None,
+                   help="servoJ lookahead of the simulated robot [s] (default: --lab's, else 0.1)")
+    p.add_argument("--sim-gain", type=float, default=None,
+                   help="servoJ gain of the simulated robot (default: --lab's, else 300)")
     return p
+
+
+def servo_options(args: argparse.Namespace) -> tuple[ServoModel | None, SimRobotParams]:
+    """The servo model for the predicted feed-forward and the sim robot's parameters from the options."""
+    servo = None
+    look, gain = SimRobotParams.lookahead_time_s, SimRobotParams.gain
+    if args.lab or args.robot:
+        if not (args.lab and args.robot):
+            raise TrajectoryError("--lab and --robot go together")
+        try:
+            cfg = load_lab(args.lab).robot_by_id(args.robot)
+        except (FileNotFoundError, KeyError, ValueError) as exc:
+            raise TrajectoryError(f"--lab {args.lab}: {exc}") from exc
+        look, gain = cfg.ur_rtde.servo_lookahead_s, cfg.ur_rtde.servo_gain
+        if cfg.servo is None:
+            raise TrajectoryError(f"--lab {args.lab}: robot {args.robot!r} has no identified servo model "
+                                  f"(run: orbitemu identify --robot {args.robot} --lab {args.lab})")
+        servo = ServoModel(cfg.servo.lag_s, cfg.servo.lag2_s2)
+    if args.servo_model:
+        try:
+            vals = [float(v) for v in args.servo_model.split(",")]
+            servo = ServoModel(*vals) if 1 <= len(vals) <= 2 else None
+        except (TypeError, ValueError) as exc:
+            raise TrajectoryError(f"--servo-model: {exc}") from exc
+        if servo is None:
+            raise TrajectoryError("--servo-model: expected LAG_S or LAG_S,LAG2_S2")
+    try:
+        sim = SimRobotParams(lookahead_time_s=args.sim_lookahead_s if args.sim_lookahead_s is not None else look,
+                             gain=args.sim_gain if args.sim_gain is not None else gain)
+    except ValueError as exc:
+        raise TrajectoryError(str(exc)) from exc
+    if not (sim.lookahead_time_s > 0.0 and sim.gain > 0.0):
+        raise TrajectoryError("--sim-lookahead-s and --sim-gain must be > 0")
+    return servo, sim
 
 
 def track_main(argv: list[str] | None = None) -> int:
@@ -271,14 +327,17 @@ def track_main(argv: list[str] | None = None) -> int:
         else:
             raise TrajectoryError(f"{args.trajectory}: no initial joints: pass --q0 or a '# q0: ...' header line")
         tool = parse_tool(args.tool) if args.tool else None
+        servo, sim_params = servo_options(args)
     except TrajectoryError as exc:
         parser.exit(2, f"orbitemu track: error: {exc}\n")
     if args.out.exists() and not args.force:
         parser.exit(2, f"orbitemu track: error: {args.out} exists (use --force to overwrite)\n")
     model: Ur10eModel = build_ur10e(tool)
     params = ControllerParams() if args.feedforward_s is None else ControllerParams(feedforward_s=args.feedforward_s)
+    if servo is not None:
+        params = dataclasses.replace(params, servo_model=servo)
     core = ControllerCore(model, make_solver(args.solver, model), params)
-    robot = SimRobot(model, q0, SimRobotParams())
+    robot = SimRobot(model, q0, sim_params)
     duration = float(traj.t_s[-1] - traj.t_s[0]) + args.settle_s
     log = simulate_tracking(traj, core, robot, duration, use_velocity=not args.no_velocity)
     write_log(log, args.out)
@@ -286,7 +345,8 @@ def track_main(argv: list[str] | None = None) -> int:
     print(
         f"{args.solver}: {len(log.t_s)} cycles, position error RMS {rms * 1e3:.3f} mm, "
         f"max {log.position_error_m.max() * 1e3:.3f} mm, "
-        f"rotation max {np.rad2deg(log.rotation_error_rad.max()):.3f} deg"
+        f"rotation RMS {np.rad2deg(np.sqrt(np.mean(np.square(log.rotation_error_rad)))):.3f} deg, "
+        f"max {np.rad2deg(log.rotation_error_rad.max()):.3f} deg"
         + (", PROTECTIVE STOP" if log.protective_stop else "")
         + f" -> {args.out}"
     )

@@ -240,6 +240,7 @@ class VfdmSolver(IKSolver):
         self._J_last = np.zeros((6, model.nv))
         self._f_last = np.zeros(6)
         self._first_error = (0.0, 0.0)
+        self._q_raw_prev: np.ndarray | None = None
         self._on_gains_changed()
 
     # -- gains ---------------------------------------------------------------------------------------------
@@ -256,6 +257,7 @@ class VfdmSolver(IKSolver):
         q = np.asarray(q, dtype=float)
         self._dq_virtual[:] = 0.0
         self._q_last = q.copy()
+        self._q_raw_prev = None
         self.limiter.reset(q)
 
     # -- one control cycle ---------------------------------------------------------------------------------
@@ -385,8 +387,17 @@ class VfdmSolver(IKSolver):
             return None
         return kin
 
-    def solve(self, q_measured: np.ndarray, base_T_target: pin.SE3, cycle_dt_s: float) -> IKResult:
-        """One control cycle (see :class:`IKSolver`): sync with ``q_measured``, iterate, limit, check finiteness."""
+    def solve(self, q_measured: np.ndarray, base_T_target: pin.SE3, cycle_dt_s: float,
+              moving_target: bool = False) -> IKResult:
+        """One control cycle (see :class:`IKSolver`): sync with ``q_measured``, iterate, limit, check finiteness.
+
+        ``moving_target``: the target is a moving command the solver lands on every cycle (the predicted
+        feed-forward, whose convergence gains make the raw solution the command itself). The limiter's braking
+        (sized for a target at rest) then brakes towards where the command could stop: the distance to go is
+        (q_raw − q_prev) + q̇_raw·|q̇_raw|/(2a), q̇_raw = (q_raw − q_raw,prev)/dt the command's joint rate, so a
+        set-point that keeps up with a moving command is not braked (it brakes when the command stops or when the
+        set-point is behind it). False (default): the braking as for a target at rest.
+        """
         q_meas = np.asarray(q_measured, dtype=float)
         if not (all_finite(q_meas) and cycle_dt_s > 0.0 and _se3_finite(base_T_target)):
             return self._fault(q_meas, "non-finite input (q_measured, target or cycle_dt_s)")
@@ -408,13 +419,20 @@ class VfdmSolver(IKSolver):
             raw_peak = float(np.abs(q_raw - self._q_last).max()) / cycle_dt_s
         clamped = _outward_beyond_limits(q_raw, q_meas, self.limits, raw_list)
         if self.params.limit_setpoints:
-            d = self._distance_to_go(q_raw)
+            if moving_target:
+                prev_raw = self._q_raw_prev if self._q_raw_prev is not None else q_raw
+                prev_cmd = self.limiter.q_prev if self.limiter.q_prev is not None else q_raw
+                qd = (q_raw - prev_raw) / cycle_dt_s
+                d = (q_raw - prev_cmd) + qd * np.abs(qd) / (2.0 * self.limiter._a_max)
+            else:
+                d = self._distance_to_go(q_raw)
             q_cmd, dq_cmd, limited = self.limiter.apply(q_meas, q_raw, cycle_dt_s, d)
             if limited and self.params.variant == "accumulating":
                 self._anti_windup(q_meas, q_raw, q_cmd)
         else:
             q_cmd, dq_cmd, limited = q_raw, (q_raw - self._q_last) / cycle_dt_s, False
         self._q_last = q_cmd.copy()
+        self._q_raw_prev = q_raw if moving_target else None
         message = "set-point limited" if limited else ""
         if clamped:
             message = "joint position limit"

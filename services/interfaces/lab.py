@@ -63,6 +63,17 @@ class UrRtde(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     watchdog_hz: Annotated[float, msgspec.Meta(ge=0)] = 10.0
 
 
+class ServoLag(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """`[robot.servo]`: the robot's identified servo lag model q_set = q + lag_s·q̇ + lag2_s2·q̈ (written by
+    `orbitemu identify`, used by the controller's predicted feed-forward; services.core.feedforward)."""
+
+    lag_s: Annotated[float, msgspec.Meta(ge=0, le=0.5)]
+    lag2_s2: Annotated[float, msgspec.Meta(ge=-0.1, le=0.1)] = 0.0
+    backend: str = ""
+    identified_utc: str = ""
+    fit_rms_rad: Annotated[float, msgspec.Meta(ge=0)] = 0.0
+
+
 class LabRobot(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """`[[robot]]`: where a robot stands and what it carries."""
 
@@ -74,6 +85,7 @@ class LabRobot(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     payload_com_m: Vec3 = (0.0, 0.0, 0.0)
     q_seed_rad: tuple[float, float, float, float, float, float] = (0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)
     ur_rtde: UrRtde = msgspec.field(default_factory=UrRtde)
+    servo: ServoLag | None = None
 
     def __post_init__(self) -> None:
         try:
