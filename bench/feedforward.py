@@ -92,7 +92,8 @@ def table() -> list[str]:
 
 
 def timing(cycles: int = 3000) -> str:
-    """Median and p99 of ControllerCore.update [µs], extrapolation vs predicted, interleaved in one loop."""
+    """Median and p99 of ControllerCore.update [µs], extrapolation vs predicted, interleaved in one loop; wall
+    time and the thread's CPU time (on a shared machine the wall time includes preemption)."""
     model = build_ur10e()
     path = rp.make_path("lissajous", model)
     servo = identified(1.0)
@@ -100,6 +101,7 @@ def timing(cycles: int = 3000) -> str:
              "on": ControllerCore(model, make_solver("vfdm", model), ControllerParams(servo_model=servo))}
     robots = {k: SimRobot(model, rp.Q_REGULAR, SimRobotParams()) for k in cores}
     times: dict[str, list[float]] = {k: [] for k in cores}
+    cpu: dict[str, list[float]] = {k: [] for k in cores}
     dt = 0.002
     for k in range(cycles):
         now = 1.0 + k * dt
@@ -110,16 +112,20 @@ def timing(cycles: int = 3000) -> str:
         target = Target(ti, M, v, w, a, al)
         for key in (("off", "on") if k % 2 == 0 else ("on", "off")):
             meas = robots[key].read()
+            c0 = time.thread_time_ns()
             t0 = time.perf_counter()
             out = cores[key].update(now, meas.q, target, False, dq_measured=meas.dq)
             times[key].append(time.perf_counter() - t0)
+            cpu[key].append((time.thread_time_ns() - c0) * 1e-9)
             robots[key].send(out.q_cmd, out.dq_cmd, dt)
+    cmed = {k: 1e6 * float(np.median(v[200:])) for k, v in cpu.items()}
     med = {k: 1e6 * float(np.median(v[200:])) for k, v in times.items()}
     p99 = {k: 1e6 * float(np.percentile(v[200:], 99)) for k, v in times.items()}
     return (f"ControllerCore.update, {cycles - 200} cycles each, interleaved: feed-forward off median "
             f"{med['off']:.1f} µs "
             f"(p99 {p99['off']:.1f}), on median {med['on']:.1f} µs (p99 {p99['on']:.1f}); added "
-            f"{med['on'] - med['off']:.1f} µs median")
+            f"{med['on'] - med['off']:.1f} µs median; thread CPU time (not counting preemption): off median "
+            f"{cmed['off']:.1f} µs, on {cmed['on']:.1f} µs, added {cmed['on'] - cmed['off']:.1f} µs")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -197,3 +197,26 @@ def test_track_cli_with_lab_and_servo_model(tmp_path: Path, capsys: pytest.Captu
     assert exc.value.code == 2 and "orbitemu identify --robot robot_1" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         track_main([str(path), "--out", str(out), "--force", "--servo-model", "0.9"])  # beyond 0.5 s
+
+
+def test_compiled_command_equals_the_formulas() -> None:
+    """`CommandKernel` (the 500 Hz path) against `predict`, `servo_command` and `convergence_target` (numpy and
+    pinocchio's exp3/log3) on random states: equal to 1e-12 (different but exact-in-theory arithmetic)."""
+    rng = np.random.default_rng(7)
+    kern = ff.CommandKernel()
+    for _ in range(50):
+        p, v, w, a, al = (rng.normal(size=3) * s for s in (0.5, 0.3, 0.5, 1.0, 1.0))
+        R = pin.exp3(rng.normal(size=3))
+        Rm, pm = pin.exp3(rng.normal(size=3) * 0.1) @ R, p + rng.normal(size=3) * 0.01
+        h, a1, a2, kt, kr = rng.uniform(0, 0.02), rng.uniform(0.05, 0.15), rng.uniform(0, 1e-3), 1.0, 1.57
+        pp, Rp, vp, wp = ff.predict(p, R, v, w, a, al, h)
+        cmd = ff.servo_command(pp, Rp, vp, wp, a, al, ff.ServoModel(a1, a2))
+        goal = ff.convergence_target(cmd, pm, Rm, kt, kr)
+        kern(p, np.ascontiguousarray(R), v, w, a, al, h, a1, a2, True, np.ascontiguousarray(Rm), pm, kt, kr)
+        assert np.allclose(kern.cmd_R, cmd.rotation, atol=1e-12) and np.allclose(kern.cmd_p, cmd.translation,
+                                                                                  atol=1e-12)
+        assert np.allclose(kern.goal_R, goal.rotation, atol=1e-12) and np.allclose(kern.goal_p, goal.translation,
+                                                                                    atol=1e-12)
+        assert np.allclose(kern.v, vp, atol=1e-15) and np.allclose(kern.w, wp, atol=1e-15)
+    kern(p, np.ascontiguousarray(R), v, w, a, al, h, a1, a2, False, np.eye(3), np.zeros(3), 1.0, 1.0)
+    assert np.array_equal(kern.goal_R, kern.cmd_R) and np.array_equal(kern.goal_p, kern.cmd_p)

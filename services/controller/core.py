@@ -161,6 +161,9 @@ class ControllerCore:
         ):
             self._solver_kinematics = solver.kinematics_at
         self._k_conv = (1.0, 1.0)
+        self._ff_kernel: ff.CommandKernel | None = None
+        self._goal: pin.SE3 | None = None
+        self._eye3, self._zero3 = np.eye(3), np.zeros(3)
         self._update_convergence()
 
     def _update_convergence(self) -> None:
@@ -275,7 +278,7 @@ class ControllerCore:
             tracked = extrapolate_target(target, horizon)
             v_pred, w_pred = target.linear_velocity_base, target.angular_velocity_base
         else:
-            tracked, v_pred, w_pred = self._predicted_command(target, age_s, servo)
+            tracked, v_pred, w_pred = self._predicted_command(target, age_s, servo, q_meas, dq_measured)
         p = tracked.translation
         if _outside_box(p, self._ws_min_f, self._ws_max_f):
             return self._hold(
@@ -285,7 +288,10 @@ class ControllerCore:
             if float(np.max(np.abs(self._dq_cmd))) > 0.0:
                 return self._hold(self._last_reason, tracked, "stopping before resuming", q_meas)
             self.solver.reset(self._q_cmd)
-        goal = self._solver_goal(tracked, q_meas, v_pred, w_pred, dq_measured, servo is not None)
+        if servo is not None and self._goal is not None:
+            goal = self._goal  # the compiled path computed it with the command
+        else:
+            goal = self._solver_goal(tracked, q_meas, v_pred, w_pred, dq_measured, servo is not None)
         if servo is not None and isinstance(self.solver, VfdmSolver):
             result = self.solver.solve(q_meas, goal, self.params.cycle_s, moving_target=True)
         else:
@@ -314,10 +320,16 @@ class ControllerCore:
         )
 
     def _predicted_command(
-        self, target: Target, age_s: float, servo: ServoModel
+        self, target: Target, age_s: float, servo: ServoModel, q_meas: np.ndarray, dq_measured: np.ndarray | None
     ) -> tuple[pin.SE3, np.ndarray, np.ndarray]:
         """The predicted feed-forward's command (services.core.feedforward items 1–2): the target predicted to
-        now at constant acceleration, then the servo inverse; returns it with the predicted velocities."""
+        now at constant acceleration, then the servo inverse; returns it with the predicted velocities. Without
+        a D term the compiled form (`feedforward.CommandKernel`) also computes the solver's goal (item 3) into
+        `self._goal`; else `_goal` is None and `_solver_goal` runs."""
+        self._goal = None
+        g = self.solver.gains
+        if not (g.d_translation > 0.0 or g.d_rotation > 0.0) or dq_measured is None:
+            return self._predicted_command_compiled(target, age_s, servo, q_meas)
         M = target.base_T_tcp
         zero = np.zeros(3)
         a = target.linear_acceleration_base if target.linear_acceleration_base is not None else zero
@@ -327,6 +339,40 @@ class ControllerCore:
                                 np.asarray(target.angular_velocity_base, float), np.asarray(a, float),
                                 np.asarray(alpha, float), h)
         return ff.servo_command(p, R, v, w, a, alpha, servo), v, w
+
+    def _predicted_command_compiled(
+        self, target: Target, age_s: float, servo: ServoModel, q_meas: np.ndarray
+    ) -> tuple[pin.SE3, np.ndarray, np.ndarray]:
+        """`_predicted_command` and the convergence goal in one compiled call (the same formulas)."""
+        kern = self._ff_kernel
+        if kern is None:
+            kern = self._ff_kernel = ff.CommandKernel()
+        M = target.base_T_tcp
+        a = target.linear_acceleration_base
+        alpha = target.angular_acceleration_base
+        k_t, k_r = self._k_conv
+        conv = k_t != 1.0 or k_r != 1.0
+        if conv:
+            fk = self.solver.kernel.fk_jacobian if isinstance(self.solver, VfdmSolver) and self.solver.kernel else None
+            if fk is not None:
+                R_meas, p_meas, _ = fk(q_meas)
+            else:
+                pin.framesForwardKinematics(self.model.model, self._data, q_meas)
+                Mm = self._data.oMf[self.model.tcp_frame_id]
+                R_meas, p_meas = np.ascontiguousarray(Mm.rotation), np.array(Mm.translation)
+        else:
+            R_meas, p_meas = self._eye3, self._zero3
+        h = min(max(age_s, 0.0), self.params.max_extrapolation_s)
+        f64 = np.float64
+        kern(np.ascontiguousarray(M.translation, f64), np.ascontiguousarray(M.rotation, f64),
+             np.ascontiguousarray(target.linear_velocity_base, f64),
+             np.ascontiguousarray(target.angular_velocity_base, f64),
+             self._zero3 if a is None else np.ascontiguousarray(a, f64),
+             self._zero3 if alpha is None else np.ascontiguousarray(alpha, f64),
+             h, servo.lag_s, servo.lag2_s2, conv, R_meas, p_meas, k_t, k_r)
+        tracked = pin.SE3(kern.cmd_R.copy(), kern.cmd_p.copy())
+        self._goal = pin.SE3(kern.goal_R.copy(), kern.goal_p.copy()) if conv else tracked
+        return tracked, kern.v.copy(), kern.w.copy()
 
     def _solver_goal(self, cmd: pin.SE3, q_meas: np.ndarray, v: np.ndarray, w: np.ndarray,
                      dq_measured: np.ndarray | None, converge: bool) -> pin.SE3:

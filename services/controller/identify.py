@@ -256,7 +256,8 @@ def main(argv: list[str] | None = None, backend_override: RobotBackend | None = 
     p.add_argument("--robot", required=True, help="robot id in the lab file")
     p.add_argument("--lab", default="default", help="lab file (path or name under deploy/labs/; default: default)")
     p.add_argument("--backend", choices=["sim", "ur_rtde"], default="sim", help="robot backend (default sim)")
-    p.add_argument("--duration-s", type=float, default=ExcitationParams.duration_s, help="excitation length [s]")
+    p.add_argument("--duration-s", type=float, default=ExcitationParams.duration_s,
+                   help="excitation length [s] (eased in and out over min(1 s, a quarter of it))")
     p.add_argument("--tcp-mm", type=float, default=ExcitationParams.tcp_mm, help="largest TCP motion [mm]")
     p.add_argument("--f-end-hz", type=float, default=ExcitationParams.f_end_hz, help="chirp end frequency [Hz]")
     p.add_argument("--sim-lookahead-s", type=float, default=None,
@@ -269,7 +270,8 @@ def main(argv: list[str] | None = None, backend_override: RobotBackend | None = 
         lab_path = resolve_lab_path(args.lab)
         lab = load_lab(lab_path)
         lab.robot_by_id(args.robot)
-        ex = ExcitationParams(duration_s=args.duration_s, tcp_mm=args.tcp_mm, f_end_hz=args.f_end_hz)
+        ex = ExcitationParams(duration_s=args.duration_s, ramp_s=min(ExcitationParams.ramp_s, args.duration_s / 4),
+                              tcp_mm=args.tcp_mm, f_end_hz=args.f_end_hz)
     except (FileNotFoundError, ConfigError, KeyError, ValueError) as err:
         print(f"orbitemu identify: {err}", file=sys.stderr)
         return 2

@@ -7,6 +7,7 @@ carried along for the latency feed-forward in `ControllerCore`.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 
 import numpy as np
@@ -15,6 +16,7 @@ import pinocchio as pin
 from services.controller.backends.base import RobotBackend
 from services.controller.core import ControllerCore, ControllerParams, Target
 from services.controller.ur10e import Ur10eModel, build_ur10e
+from services.core.feedforward import ServoModel
 from services.core.frames import pose_mul, pose_of_se3, quat_of_rotation
 from services.core.ik import IKGains, IKSolver
 from services.core.ik_baselines import make_baseline
@@ -172,6 +174,7 @@ class ControllerNode(Node):
         )
         q0 = initial_joints(self.model, base_T_tcp0, seed) if self.robot_cfg.start_at_target else seed
         self.backend: RobotBackend = backend_factory(self.model, q0)  # type: ignore[operator]
+        self._use_identified_servo(lab.robot_by_id(robot_id).servo)
         self._sat_state = bus.latest(keys.sat_state(self.sat.id), SatelliteState)
         self._estop = bus.latest(keys.estop, EStop)
         self._pub_state = bus.publisher(keys.robot_state(robot_id))
@@ -187,6 +190,21 @@ class ControllerNode(Node):
         self._mode, self._reason = "holding", "no_target"
         log.info("controller ready", extra={"robot": robot_id, "satellite": self.sat.id,
                                             "solver": self.solver.name, "q0": np.round(q0, 4).tolist()})
+
+    def _use_identified_servo(self, servo: object | None) -> None:
+        """The predicted feed-forward with the lab's identified servo model (`orbitemu identify`), when it was
+        identified on this kind of backend; else today's extrapolation (docs/controller.md)."""
+        if servo is None:
+            return
+        kind = {"SimRobot": "sim", "UrRtdeRobot": "ur_rtde"}.get(type(self.backend).__name__, "")
+        if servo.backend and kind and servo.backend != kind:  # type: ignore[attr-defined]
+            log.warning("servo model not used: identified on another backend",
+                        extra={"robot": self.ident, "identified_on": servo.backend, "backend": kind})  # type: ignore[attr-defined]
+            return
+        model = ServoModel(servo.lag_s, servo.lag2_s2)  # type: ignore[attr-defined]
+        self.core.params = dataclasses.replace(self.core.params, servo_model=model)
+        log.info("predicted feed-forward", extra={"robot": self.ident, "lag_s": model.lag_s,
+                                                  "lag2_s2": model.lag2_s2})
 
     # ---- gains queryable ---------------------------------------------------------------------------------------
     def gains_query(self, req: GainsRequest) -> GainsReply:
@@ -211,11 +229,15 @@ class ControllerNode(Node):
         only while the scenario clock runs: a loaded or paused satellite does not move."""
         R = self._base_R_R
         moving = st.run_state == "running"
+        la, aa = st.linear_acceleration, st.angular_acceleration
+        use_acc = moving and self.core.params.servo_model is not None and la is not None and aa is not None
         return Target(
             stamp_s=st.timestamp.to_s(),
             base_T_tcp=self.base_T_R * pose_se3(st.pose),
             linear_velocity_base=R.dot(vec(st.twist.linear)) if moving else np.zeros(3),  # = R @ v (same BLAS call)
             angular_velocity_base=R.dot(vec(st.twist.angular)) if moving else np.zeros(3),
+            linear_acceleration_base=R.dot(vec(la)) if use_acc else None,  # type: ignore[arg-type]
+            angular_acceleration_base=R.dot(vec(aa)) if use_acc else None,  # type: ignore[arg-type]
         )
 
     def wake_sources(self) -> list[Latest[SatelliteState]]:  # type: ignore[override]
@@ -256,7 +278,8 @@ class ControllerNode(Node):
             if ws != self._last_wrench_stamp and ws > 0:
                 self._last_wrench_stamp = ws
                 self.latency_s = now_s - ws * 1e-9
-        out = self.core.update(now_s, meas.q, target, self._estop_engaged, meas.protective_stop, hold=hold)
+        out = self.core.update(now_s, meas.q, target, self._estop_engaged, meas.protective_stop, hold=hold,
+                               dq_measured=meas.dq)
         self.last_output = out
         # The robot's servo consumes one set-point per nominal cycle (UR: RTDE at 500 Hz on the robot's clock);
         # a late tick means the servo kept following the previous set-point for the extra time.

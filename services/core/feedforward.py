@@ -28,8 +28,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import pinocchio as pin
+
+from services.core.vfdm_kernel import log3
 
 #: Largest per-cycle residual fraction the convergence feed-forward compensates (above: gain ≤ 10, slow
 #: solver settings such as cartesian_controllers' dt = 0.02 s — scaling would only amplify noise).
@@ -98,3 +101,95 @@ def convergence_target(
     if k_rot == 1.0:
         return pin.SE3(cmd.rotation, p)
     return pin.SE3(pin.exp3(k_rot * pin.log3(cmd.rotation @ R_meas.T)) @ R_meas, p)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Compiled form (the 500 Hz path): the same formulas in one call, no temporaries
+# ---------------------------------------------------------------------------------------------------------------
+
+_jit = numba.njit(cache=True, nogil=True, error_model="numpy")
+
+
+@_jit
+def _exp3(r0, r1, r2, out):  # type: ignore[no-untyped-def]
+    """Rodrigues' formula: the rotation of the rotation vector (r0, r1, r2) into out (3×3)."""
+    th2 = r0 * r0 + r1 * r1 + r2 * r2
+    if th2 < 1e-16:  # series: sin θ/θ ≈ 1 − θ²/6, (1 − cos θ)/θ² ≈ ½ − θ²/24
+        a = 1.0 - th2 / 6.0
+        b = 0.5 - th2 / 24.0
+    else:
+        th = math.sqrt(th2)
+        a = math.sin(th) / th
+        b = (1.0 - math.cos(th)) / th2
+    out[0, 0] = 1.0 - b * (r1 * r1 + r2 * r2)
+    out[1, 1] = 1.0 - b * (r0 * r0 + r2 * r2)
+    out[2, 2] = 1.0 - b * (r0 * r0 + r1 * r1)
+    out[0, 1] = b * r0 * r1 - a * r2
+    out[1, 0] = b * r0 * r1 + a * r2
+    out[0, 2] = b * r0 * r2 + a * r1
+    out[2, 0] = b * r0 * r2 - a * r1
+    out[1, 2] = b * r1 * r2 - a * r0
+    out[2, 1] = b * r1 * r2 + a * r0
+
+
+@_jit
+def _matmul3(A, B, out):  # type: ignore[no-untyped-def]
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+
+
+@_jit
+def command_kernel(p, R, v, w, a, al, h, a1, a2, conv, R_meas, p_meas, k_t, k_r,  # type: ignore[no-untyped-def]
+                   cmd_R, cmd_p, goal_R, goal_p, v_out, w_out, tmp, tmp2, e):
+    """Items 1–3 of the module docstring in one call: prediction by `h`, servo inverse (a1, a2) → cmd; with
+    `conv` the convergence target from the measured TCP (R_meas, p_meas) with gains k_t, k_r → goal (else
+    goal = cmd). Predicted velocities into v_out, w_out. `tmp`, `tmp2` (3×3) and `e` (3) are work arrays."""
+    hh = 0.5 * h * h
+    for i in range(3):
+        v_out[i] = v[i] + a[i] * h
+        w_out[i] = w[i] + al[i] * h
+    _exp3(w[0] * h + al[0] * hh, w[1] * h + al[1] * hh, w[2] * h + al[2] * hh, tmp)
+    _matmul3(tmp, R, tmp2)  # R̂
+    _exp3(w_out[0] * a1 + al[0] * a2, w_out[1] * a1 + al[1] * a2, w_out[2] * a1 + al[2] * a2, tmp)
+    _matmul3(tmp, tmp2, cmd_R)
+    for i in range(3):
+        cmd_p[i] = p[i] + v[i] * h + a[i] * hh + v_out[i] * a1 + a[i] * a2
+    if not conv:
+        for i in range(3):
+            goal_p[i] = cmd_p[i]
+            for j in range(3):
+                goal_R[i, j] = cmd_R[i, j]
+        return
+    for i in range(3):
+        goal_p[i] = p_meas[i] + k_t * (cmd_p[i] - p_meas[i]) if k_t != 1.0 else cmd_p[i]
+    if k_r == 1.0:
+        for i in range(3):
+            for j in range(3):
+                goal_R[i, j] = cmd_R[i, j]
+        return
+    for i in range(3):  # cmd_R · R_measᵀ
+        for j in range(3):
+            tmp[i, j] = cmd_R[i, 0] * R_meas[j, 0] + cmd_R[i, 1] * R_meas[j, 1] + cmd_R[i, 2] * R_meas[j, 2]
+    log3(tmp, e)
+    _exp3(k_r * e[0], k_r * e[1], k_r * e[2], tmp2)
+    _matmul3(tmp2, R_meas, goal_R)
+
+
+class CommandKernel:
+    """`command_kernel` with its work arrays (one per controller; results are overwritten by the next call)."""
+
+    def __init__(self) -> None:
+        self.cmd_R, self.cmd_p = np.empty((3, 3)), np.empty(3)
+        self.goal_R, self.goal_p = np.empty((3, 3)), np.empty(3)
+        self.v, self.w = np.empty(3), np.empty(3)
+        self._tmp, self._tmp2, self._e = np.empty((3, 3)), np.empty((3, 3)), np.empty(3)
+        z3, eye = np.zeros(3), np.eye(3)
+        self(z3, eye, z3, z3, z3, z3, 0.0, 0.1, 0.0, True, eye, z3, 1.0, 1.5)  # compile / load the cache now
+
+    def __call__(self, p: np.ndarray, R: np.ndarray, v: np.ndarray, w: np.ndarray, a: np.ndarray, al: np.ndarray,
+                 h: float, a1: float, a2: float, conv: bool, R_meas: np.ndarray, p_meas: np.ndarray, k_t: float,
+                 k_r: float) -> None:
+        command_kernel(p, R, v, w, a, al, float(h), float(a1), float(a2), bool(conv), R_meas, p_meas, float(k_t),
+                       float(k_r), self.cmd_R, self.cmd_p, self.goal_R, self.goal_p, self.v, self.w, self._tmp,
+                       self._tmp2, self._e)

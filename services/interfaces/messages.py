@@ -133,6 +133,10 @@ class SatelliteState(msgspec.Struct, frozen=True, gc=False):
     wrench_stale: bool = False
     wrench_stamp: Time | None = None
     frame_id: str = "R"
+    #: Acceleration of the COM in R [m/s²] and of the body rate relative to R (R axes) [rad/s²] under the wrench
+    #: being held (services.ods.acceleration): what the controllers predict with (None: not published).
+    linear_acceleration: Vector3 | None = None
+    angular_acceleration: Vector3 | None = None
 
 
 class ContactWrench(msgspec.Struct, frozen=True, gc=False):

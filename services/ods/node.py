@@ -336,7 +336,9 @@ class OdsNode(Node):
         stamp = Time.from_ns(now_ns)
         time_s = self.engine.time_s
         forces, torques = self._applied_f.tolist(), self._applied_t.tolist()
-        for i, (sat_id, (p, v, q, w)) in enumerate(zip(self.engine.ids, self.engine.rows(), strict=True)):
+        rows = self.engine.rows()
+        lin_acc, ang_acc = self._accelerations(time_s, rows)
+        for i, (sat_id, (p, v, q, w)) in enumerate(zip(self.engine.ids, rows, strict=True)):
             msg = SatelliteState(
                 timestamp=stamp,
                 sat_id=sat_id,
@@ -347,8 +349,23 @@ class OdsNode(Node):
                 applied_wrench=Wrench(force=Vector3(*forces[i]), torque=Vector3(*torques[i])),
                 wrench_stale=bool(self._stale[i]),
                 wrench_stamp=self._wrench_stamp[i],
+                linear_acceleration=Vector3(*lin_acc[i]),
+                angular_acceleration=Vector3(*ang_acc[i]),
             )
             self._pubs[sat_id].put(msg)  # type: ignore[attr-defined]
+
+    def _accelerations(self, time_s: float, rows: list) -> tuple[list[list[float]], list[list[float]]]:
+        """Accelerations published with the states (services.ods.acceleration), as plain floats per satellite."""
+        if getattr(self, "_acc_for", None) is not self.scenario:  # built per loaded scenario (masses, Ω)
+            from services.ods.acceleration import AccelerationEstimator
+
+            self._acc_for = self.scenario
+            self._acc_est = AccelerationEstimator(len(rows), self.omega)
+            self._acc_inv_m = np.array([1.0 / s.mass_kg for s in satellite_specs(self.scenario)])
+        est, inv_m = self._acc_est, self._acc_inv_m
+        lin, ang = est.update(time_s, np.array([r[0] for r in rows]), np.array([r[1] for r in rows]),
+                              np.array([r[3] for r in rows]), self._applied_f * inv_m[:, None])
+        return lin.tolist(), ang.tolist()
 
     def status(self) -> tuple[str, str, dict[str, float | int | str | bool]]:
         """Run state, pause reason, scenario time and wrench-input counters."""
