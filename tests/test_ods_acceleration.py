@@ -38,7 +38,7 @@ def test_linear_and_angular_accelerations_match_the_trajectory() -> None:
     rows, lin, ang = [], [], []
     for _ in range(40):
         (p, v, _q, w), = eng.rows()
-        la, aa = est.update(eng.time_s, np.array([p]), np.array([v]), np.array([w]), F / 4.0)
+        la, aa = est.update(eng.time_s, [p], [v], [w], (F / 4.0).tolist())
         rows.append((np.array(v), np.array(w)))
         lin.append(la[0])
         ang.append(aa[0])
@@ -52,11 +52,17 @@ def test_linear_and_angular_accelerations_match_the_trajectory() -> None:
         assert np.allclose(ang[k], dw, atol=0.02 * np.linalg.norm(dw) + 1e-9)
     # the clock stands still (paused): the angular estimate keeps its last value; a reset (time back): zero
     (p, v, _q, w), = eng.rows()
-    _, a_same = est.update(eng.time_s, np.array([p]), np.array([v]), np.array([w]), F / 4.0)
-    _, a_again = est.update(eng.time_s, np.array([p]), np.array([v]), np.array([w]), F / 4.0)
-    assert np.array_equal(a_same, a_again)
-    _, a_reset = est.update(0.0, np.array([p]), np.array([v]), np.array([w]), F / 4.0)
+    _, a_same = est.update(eng.time_s, [p], [v], [w], (F / 4.0).tolist())
+    _, a_again = est.update(eng.time_s, [p], [v], [w], (F / 4.0).tolist())
+    assert a_same == a_again
+    _, a_reset = est.update(0.0, [p], [v], [w], (F / 4.0).tolist())
     assert not np.any(a_reset)
+    # the linear terms are cw_rhs's
+    from services.core.cw import cw_rhs
+
+    a_ref = cw_rhs(np.array([[*p, *v]]), F / 4.0, eng.omega)[0, 3:6]
+    assert np.allclose(est.update(eng.time_s, [p], [v], [w], (F / 4.0).tolist())[0][0], a_ref, rtol=1e-15,
+                       atol=1e-18)
 
 
 def test_controller_uses_the_servo_model_only_from_its_backend_kind() -> None:

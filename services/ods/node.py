@@ -361,11 +361,10 @@ class OdsNode(Node):
 
             self._acc_for = self.scenario
             self._acc_est = AccelerationEstimator(len(rows), self.omega)
-            self._acc_inv_m = np.array([1.0 / s.mass_kg for s in satellite_specs(self.scenario)])
+            self._acc_inv_m = [1.0 / s.mass_kg for s in satellite_specs(self.scenario)]
         est, inv_m = self._acc_est, self._acc_inv_m
-        lin, ang = est.update(time_s, np.array([r[0] for r in rows]), np.array([r[1] for r in rows]),
-                              np.array([r[3] for r in rows]), self._applied_f * inv_m[:, None])
-        return lin.tolist(), ang.tolist()
+        fm = [[c * k for c in f] for f, k in zip(self._applied_f.tolist(), inv_m, strict=True)]
+        return est.update(time_s, [r[0] for r in rows], [r[1] for r in rows], [r[3] for r in rows], fm)
 
     def status(self) -> tuple[str, str, dict[str, float | int | str | bool]]:
         """Run state, pause reason, scenario time and wrench-input counters."""
