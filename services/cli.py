@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "track": ("services.controller.track", "track_main", "track a TCP trajectory CSV offline with the sim robot"),
     "ctl": ("services.ctl", "main", "send a command to a running scenario (start, pause, estop, gains...)"),
     "deploy": ("services.deploy.install", "main", "lab deployment: certificates, install on a computer, check it"),
+    "identify": ("services.controller.identify", "main", "identify a robot's servo lag model into the lab file"),
 }
 
 

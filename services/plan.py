@@ -34,6 +34,7 @@ import pinocchio as pin
 from services.controller.core import ControllerParams
 from services.core.attitude import box_inertia
 from services.core.contact import ContactParams
+from services.core.feedforward import ServoModel
 from services.core.ik import IKGains
 from services.core.ik_baselines import BaselineParams
 from services.core.orbit import mean_motion
@@ -41,7 +42,7 @@ from services.core.push import Push
 from services.core.vfdm import VfdmParams, VirtualModelParams
 from services.core.wrench import ProcessorConfig
 from services.ftsensor.sim_backend import SimSensorParams
-from services.interfaces.lab import Lab, LabSensor, UrRtde, load_lab, resolve_lab_path
+from services.interfaces.lab import Lab, LabSensor, ServoLag, UrRtde, load_lab, resolve_lab_path
 from services.interfaces.scenario import SCENARIO_DIR, Scenario, load_scenario, resolve_scenario_path
 from services.ods.engine import SatelliteSpec
 
@@ -422,7 +423,16 @@ def _solver_plan(scenario: Scenario, robot_id: str) -> SolverPlan:
     return SolverPlan(r.solver, gains, vfdm)
 
 
-def _control_params(scenario: Scenario, robot_id: str) -> ControllerParams:
+def _servo_model(servo: ServoLag | None, backend: str) -> ServoModel | None:
+    """The lab's identified servo lag model for the predicted feed-forward (`orbitemu identify`), used only when it
+    was identified on this kind of backend (a model of the simulator says nothing of the arm); else None, today's
+    extrapolation (docs/controller.md)."""
+    if servo is None or (servo.backend and servo.backend != backend):
+        return None
+    return ServoModel(servo.lag_s, servo.lag2_s2)
+
+
+def _control_params(scenario: Scenario, robot_id: str, servo: ServoModel | None = None) -> ControllerParams:
     r = scenario.robot_by_id(robot_id)
     sf, d = r.safety, ControllerParams()
     lo = _v3(_or(sf.workspace_min_m, d.workspace_min_m))
@@ -436,6 +446,7 @@ def _control_params(scenario: Scenario, robot_id: str) -> ControllerParams:
         workspace_min_m=lo,
         workspace_max_m=hi,
         feedforward_s=float(_or(sf.feedforward_s, d.feedforward_s)),
+        servo_model=servo,
     )
 
 
@@ -500,7 +511,8 @@ def compile_plan(scenario: Scenario, lab: Lab, overrides: Overrides | None = Non
                 # a real robot is never teleported: it starts where it is and the controller takes it there
                 start_at_target=r.start_at_target and backend == "sim",
                 initial_position_m=_v3(s.position_m), initial_orientation_xyzw=_q4(s.orientation_xyzw),
-                solver=_solver_plan(scenario, sat.robot), control=_control_params(scenario, sat.robot),
+                solver=_solver_plan(scenario, sat.robot),
+                control=_control_params(scenario, sat.robot, _servo_model(lab_robot.servo, backend)),
             )
         if sat.sensor:
             cfg = scenario.sensor_by_id(sat.sensor)

@@ -136,7 +136,8 @@ class ControllerNode(Node):
         self._mode, self._reason = "holding", "no_target"
         log.info("controller ready", extra={"robot": robot_id, "satellite": self.sat_id, "scenario":
                                             plan.scenario.label(), "solver": self.solver.name,
-                                            "q0": np.round(q0, 4).tolist()})
+                                            "q0": np.round(q0, 4).tolist(),
+                                            "servo_model": repr(plan.control.servo_model)})
 
     def _configure(self, plan: ControllerPlan) -> None:
         """Everything that follows from the plan: frames, model, solver, control logic, the satellite followed."""
@@ -219,11 +220,15 @@ class ControllerNode(Node):
         only while the scenario clock runs: a loaded or paused satellite does not move."""
         R = self._base_R_R
         moving = st.run_state == "running"
+        la, aa = st.linear_acceleration, st.angular_acceleration
+        use_acc = moving and self.core.params.servo_model is not None and la is not None and aa is not None
         return Target(
             stamp_s=st.timestamp.to_s(),
             base_T_tcp=self.base_T_R * pose_se3(st.pose),
             linear_velocity_base=R.dot(vec(st.twist.linear)) if moving else np.zeros(3),  # = R @ v (same BLAS call)
             angular_velocity_base=R.dot(vec(st.twist.angular)) if moving else np.zeros(3),
+            linear_acceleration_base=R.dot(vec(la)) if use_acc else None,  # type: ignore[arg-type]
+            angular_acceleration_base=R.dot(vec(aa)) if use_acc else None,  # type: ignore[arg-type]
         )
 
     def wake_sources(self) -> Sequence[Latest[SatelliteState]]:
@@ -264,7 +269,8 @@ class ControllerNode(Node):
             if ws != self._last_wrench_stamp and ws > 0:
                 self._last_wrench_stamp = ws
                 self.latency_s = now_s - ws * 1e-9
-        out = self.core.update(now_s, meas.q, target, self._estop_engaged, meas.protective_stop, hold=hold)
+        out = self.core.update(now_s, meas.q, target, self._estop_engaged, meas.protective_stop, hold=hold,
+                               dq_measured=meas.dq)
         self.last_output = out
         # The robot's servo consumes one set-point per nominal cycle (UR: RTDE at 500 Hz on the robot's clock);
         # a late tick means the servo kept following the previous set-point for the extra time.

@@ -254,9 +254,8 @@ def check(machine: str, prefix: Path, report: Report, reach: bool = True) -> Non
     """What is wrong with `machine`'s installation under `prefix`."""
     import json
 
-    from services.interfaces.lab import load_lab
-    from services.interfaces.scenario import load_scenario
     from services.interfaces.tomlconfig import ConfigError, load
+    from services.plan import load_plan
     from services.runtime.service import ServiceConfig
     from services.runtime.zenoh_bus import ZenohOptions, config_endpoints, make_config
 
@@ -293,8 +292,7 @@ def check(machine: str, prefix: Path, report: Report, reach: bool = True) -> Non
         path = prefix / "etc/orbitemu" / f"{name}.toml"
         try:
             cfg = load(path, ServiceConfig)
-            sc = load_scenario(cfg.scenario)
-            load_lab(cfg.lab or sc.lab)
+            load_plan(cfg.scenario, cfg.lab)  # the scenario and the lab as the service will compile them
             opts = ZenohOptions(listen=tuple(cfg.zenoh.listen), connect=tuple(cfg.zenoh.connect),
                                 config_file=cfg.zenoh.config, tls_certificate=cfg.zenoh.certificate,
                                 tls_private_key=cfg.zenoh.private_key)
