@@ -7,13 +7,11 @@ one (a mean over the last interval) to the change of the acceleration over that 
 
 from __future__ import annotations
 
-from types import SimpleNamespace
-
+import msgspec
 import numpy as np
 import pytest
 
 from services.controller.core import ControllerParams
-from services.controller.node import ControllerNode
 from services.core.attitude import box_inertia
 from services.core.orbit import mean_motion
 from services.interfaces.lab import ServoLag
@@ -65,21 +63,22 @@ def test_linear_and_angular_accelerations_match_the_trajectory() -> None:
                        atol=1e-18)
 
 
-def test_controller_uses_the_servo_model_only_from_its_backend_kind() -> None:
+def test_the_plan_uses_the_servo_model_only_from_its_backend_kind() -> None:
     """A model identified on the sim drives the sim robot's predicted feed-forward; on another backend kind it is
-    not used (the extrapolation stays); no model: unchanged."""
-    class SimRobot:  # the backend's class name is what the node checks
-        pass
+    not used (the extrapolation stays); no model: unchanged. The run plan makes this decision for every entry
+    point (services.plan), so it is checked on the compiled controller plan."""
+    from services.interfaces.lab import load_lab
+    from services.interfaces.scenario import load_scenario
+    from services.plan import compile_plan
 
-    def node(backend: object) -> SimpleNamespace:
-        return SimpleNamespace(backend=backend, ident="robot_1", core=SimpleNamespace(params=ControllerParams()))
+    sc, lab = load_scenario("collision"), load_lab("default")
 
-    n = node(SimRobot())
-    ControllerNode._use_identified_servo(n, ServoLag(lag_s=0.1038, lag2_s2=3.86e-4, backend="sim"))  # type: ignore[arg-type]
-    assert n.core.params.servo_model is not None and n.core.params.servo_model.lag_s == pytest.approx(0.1038)
-    n = node(SimRobot())
-    ControllerNode._use_identified_servo(n, ServoLag(lag_s=0.1038, backend="ur_rtde"))  # type: ignore[arg-type]
-    assert n.core.params.servo_model is None
-    n = node(SimRobot())
-    ControllerNode._use_identified_servo(n, None)  # type: ignore[arg-type]
-    assert n.core.params == ControllerParams()
+    def with_servo(servo: ServoLag | None) -> ControllerParams:
+        robots = [msgspec.structs.replace(r, servo=servo) if r.id == "robot_1" else r for r in lab.robot]
+        return compile_plan(sc, msgspec.structs.replace(lab, robot=robots)).controllers["robot_1"].control
+
+    on_sim = with_servo(ServoLag(lag_s=0.1038, lag2_s2=3.86e-4, backend="sim")).servo_model
+    assert on_sim is not None and on_sim.lag_s == pytest.approx(0.1038) and on_sim.lag2_s2 == pytest.approx(3.86e-4)
+    assert with_servo(ServoLag(lag_s=0.1038, backend="ur_rtde")).servo_model is None
+    assert with_servo(None) == compile_plan(sc, lab).controllers["robot_1"].control
+    assert with_servo(None).servo_model is None
