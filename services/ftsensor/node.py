@@ -284,7 +284,8 @@ class FtSensorNode(Node):
         self._deadband_f, self._deadband_t = pr.deadband_force_n, pr.deadband_torque_nm
         self._pub_raw = bus.publisher(keys.ft_raw(sensor_id))
         self._pub_wrench = bus.publisher(keys.sat_wrench(self.sat.id))
-        bus.queryable(keys.ft_command(sensor_id), SensorCommandRequest, self.command)
+        bus.queryable(keys.ft_command(sensor_id), SensorCommandRequest, self.command,
+                      reject=self._refused)
         self._t_scn_prev: float | None = None
         self.fault = ""
         self.faults = 0
@@ -294,6 +295,12 @@ class FtSensorNode(Node):
                                         "contact_pose_source": self.pose_source})
 
     # ---- commands ---------------------------------------------------------------------------------------------
+    def _refused(self, reason: str) -> SensorCommandReply:
+        """The reply to a command the bus could not decode or that breaks the message's bounds."""
+        if "$.command" in reason:
+            reason += f" (allowed: {', '.join(SENSOR_COMMANDS)})"
+        return SensorCommandReply(ok=False, message=reason, faulty=bool(self.fault), fault=self.fault)
+
     def command(self, req: SensorCommandRequest) -> SensorCommandReply:
         """tare / clear_fault / push / status."""
         if req.command not in SENSOR_COMMANDS:

@@ -10,9 +10,39 @@ Conventions (docs/conventions.md): SI units, quaternions scalar-last x, y, z, w,
 
 from __future__ import annotations
 
-from typing import ClassVar
+from typing import Annotated, ClassVar, Literal, get_args
 
 import msgspec
+
+# ---------------------------------------------------------------------------------------------------------------
+# Value bounds, checked when a message is decoded (one definition: a payload outside them is refused by the bus
+# and counted, it never reaches a node). Construction in code does not check them.
+# ---------------------------------------------------------------------------------------------------------------
+
+#: Largest whole seconds of a stamp: every stamp is a valid mcap time, [0, 2^64) ns.
+MAX_STAMP_SEC = (2**64 - 1) // 1_000_000_000 - 1
+#: Bound of any vector component (positions [m], velocities, forces [N], torques [N·m]): rejects Inf, NaN and
+#: absurd values; the lab's numbers are below 1e3, orbits' below 1e8.
+MAX_COMPONENT = 1e9
+Component = Annotated[float, msgspec.Meta(ge=-MAX_COMPONENT, le=MAX_COMPONENT)]
+#: A quaternion component (a unit quaternion's are in [-1, 1]; slack for rounding, normalised by receivers).
+QuatComponent = Annotated[float, msgspec.Meta(ge=-1.5, le=1.5)]
+#: Bounds of a live gain change (`GainsRequest`): non-negative like the scenario files; above 1e4 the VFDM
+#: (paper eq. 13) only saturates its set-point limiter, and a gain of 1e308 overflowed it.
+MAX_GAIN = 1e4
+GainValue = Annotated[float, msgspec.Meta(ge=0.0, le=MAX_GAIN)]
+#: VFDM iterations per cycle: the scenario files' bound (scenario `Gains.iterations`); 100,000 dropped a
+#: 500 Hz controller to 5.5 Hz.
+Iterations = Annotated[int, msgspec.Meta(ge=1, le=1000)]
+#: An operator push (`SensorCommandRequest`): at most the default overload threshold of the sensor processing
+#: (200 N) for at most 10 s; its direction is a 3-vector of bounded components.
+MAX_PUSH_FORCE_N = 200.0
+MAX_PUSH_DURATION_S = 10.0
+#: Longest interval one contact packet covers [s] (real ones cover one sensor tick, 2 ms).
+MAX_PACKET_S = 1.0
+#: Short words (commands, ops) and free text (reasons, scenario names) in requests.
+Word = Annotated[str, msgspec.Meta(max_length=32)]
+Text = Annotated[str, msgspec.Meta(max_length=256)]
 
 # ---------------------------------------------------------------------------------------------------------------
 # Building blocks (Foxglove field names)
@@ -22,8 +52,8 @@ import msgspec
 class Time(msgspec.Struct, frozen=True, gc=False):
     """A time stamp: whole seconds and nanoseconds (Foxglove `Time`)."""
 
-    sec: int
-    nsec: int
+    sec: Annotated[int, msgspec.Meta(ge=0, le=MAX_STAMP_SEC)]
+    nsec: Annotated[int, msgspec.Meta(ge=0, le=999_999_999)]
 
     @classmethod
     def from_ns(cls, t_ns: int) -> Time:
@@ -48,9 +78,9 @@ class Time(msgspec.Struct, frozen=True, gc=False):
 class Vector3(msgspec.Struct, frozen=True):
     """A 3-vector (Foxglove `Vector3`)."""
 
-    x: float
-    y: float
-    z: float
+    x: Component
+    y: Component
+    z: Component
 
     def to_list(self) -> list[float]:
         """As [x, y, z]."""
@@ -66,10 +96,10 @@ class Vector3(msgspec.Struct, frozen=True):
 class Quaternion(msgspec.Struct, frozen=True, gc=False):
     """A unit quaternion, scalar last (Foxglove `Quaternion`)."""
 
-    x: float
-    y: float
-    z: float
-    w: float
+    x: QuatComponent
+    y: QuatComponent
+    z: QuatComponent
+    w: QuatComponent
 
     def to_list(self) -> list[float]:
         """As [x, y, z, w]."""
@@ -156,8 +186,8 @@ class ContactWrench(msgspec.Struct, frozen=True, gc=False):
     faulty: bool = False
     fault: str = ""
     source_stamp: Time | None = None
-    apply_from_s: float | None = None
-    apply_for_s: float = 0.0
+    apply_from_s: Annotated[float, msgspec.Meta(ge=0.0, le=MAX_COMPONENT)] | None = None
+    apply_for_s: Annotated[float, msgspec.Meta(ge=0.0, le=MAX_PACKET_S)] = 0.0
     frame_id: str = "R"
 
 
@@ -269,7 +299,8 @@ class FrameTransform(msgspec.Struct, frozen=True, gc=False):
 # Requests and replies (queryables)
 # ---------------------------------------------------------------------------------------------------------------
 
-ODS_COMMANDS = ("status", "load", "start", "pause", "resume", "reset", "stop")
+OdsCommand = Literal["status", "load", "start", "pause", "resume", "reset", "stop"]
+ODS_COMMANDS: tuple[str, ...] = get_args(OdsCommand)
 
 
 class OdsControlRequest(msgspec.Struct, frozen=True, gc=False):
@@ -277,9 +308,9 @@ class OdsControlRequest(msgspec.Struct, frozen=True, gc=False):
 
     SCHEMA: ClassVar[str] = "orbitemu.OdsControlRequest"
 
-    command: str
-    scenario: str = ""
-    reason: str = ""
+    command: OdsCommand
+    scenario: Text = ""
+    reason: Text = ""
 
 
 class OdsControlReply(msgspec.Struct, frozen=True, gc=False):
@@ -311,13 +342,13 @@ class GainsRequest(msgspec.Struct, frozen=True, gc=False):
 
     SCHEMA: ClassVar[str] = "orbitemu.GainsRequest"
 
-    op: str = "get"
-    p_trans: float | None = None
-    p_rot: float | None = None
-    d_trans: float | None = None
-    d_rot: float | None = None
-    error_scale: float | None = None
-    iterations: int | None = None
+    op: Literal["get", "set"] = "get"
+    p_trans: GainValue | None = None
+    p_rot: GainValue | None = None
+    d_trans: GainValue | None = None
+    d_rot: GainValue | None = None
+    error_scale: GainValue | None = None
+    iterations: Iterations | None = None
 
 
 class GainsReply(msgspec.Struct, frozen=True, gc=False):
@@ -330,7 +361,8 @@ class GainsReply(msgspec.Struct, frozen=True, gc=False):
     message: str = ""
 
 
-SENSOR_COMMANDS = ("status", "tare", "clear_fault", "push")
+SensorCommand = Literal["status", "tare", "clear_fault", "push"]
+SENSOR_COMMANDS: tuple[str, ...] = get_args(SensorCommand)
 
 
 class SensorCommandRequest(msgspec.Struct, frozen=True, gc=False):
@@ -342,10 +374,12 @@ class SensorCommandRequest(msgspec.Struct, frozen=True, gc=False):
 
     SCHEMA: ClassVar[str] = "orbitemu.SensorCommandRequest"
 
-    command: str
-    direction: list[float] = msgspec.field(default_factory=lambda: [1.0, 0.0, 0.0])
-    magnitude_n: float = 0.0
-    duration_s: float = 0.0
+    command: SensorCommand
+    direction: Annotated[list[Component], msgspec.Meta(min_length=3, max_length=3)] = msgspec.field(
+        default_factory=lambda: [1.0, 0.0, 0.0]
+    )
+    magnitude_n: Annotated[float, msgspec.Meta(ge=0.0, le=MAX_PUSH_FORCE_N)] = 0.0
+    duration_s: Annotated[float, msgspec.Meta(ge=0.0, le=MAX_PUSH_DURATION_S)] = 0.0
 
 
 class SensorCommandReply(msgspec.Struct, frozen=True, gc=False):

@@ -96,7 +96,8 @@ class OdsNode(Node):
         #: Start by itself once every peer is alive (`orbitemu ods --start`).
         self.autostart = False
         self._load(scenario, scenario_name)
-        bus.queryable(keys.ods_control, OdsControlRequest, self.control)
+        bus.queryable(keys.ods_control, OdsControlRequest, self.control,
+                      reject=self._refused)
 
     # ---- scenario -------------------------------------------------------------------------------------------
     def _load(self, scenario: Scenario, name: str) -> None:
@@ -167,6 +168,12 @@ class OdsNode(Node):
             ok=ok, state=self.run_state, message=message, scenario=self.scenario_name,
             scenario_time_s=self.engine.time_s, pause_reason=self.pause_reason,
         )
+
+    def _refused(self, reason: str) -> OdsControlReply:
+        """The reply to a control request the bus could not decode or that breaks the message's bounds."""
+        if "$.command" in reason:
+            reason += f" (allowed: {', '.join(ODS_COMMANDS)})"
+        return self._reply(False, reason)
 
     def control(self, req: OdsControlRequest) -> OdsControlReply:
         """load / start / pause / resume / reset / stop / status; replies with the state after the command."""

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections import deque
 from collections.abc import Callable
 from typing import Generic, Protocol, TypeVar
@@ -22,6 +23,83 @@ from services.runtime.clock import Clock
 T = TypeVar("T", bound=msgspec.Struct)
 R = TypeVar("R", bound=msgspec.Struct)
 log = logging.getLogger("orbitemu.bus")
+
+
+class Rejections:
+    """Counts refused inputs per key with the last reason, and logs every distinct reason once, then counts.
+
+    Shared by every subscription and queryable of one bus (and by node-level checks on decoded values), so a
+    service's `ServiceStatus` reports them all (`StatusPublisher`). Thread-safe: transport callbacks count too.
+    """
+
+    #: Keys counted separately; beyond, rejections are counted under "other" (a flood of keys stays bounded).
+    MAX_KEYS = 64
+    #: Distinct reasons logged in full; beyond, they are only counted.
+    MAX_REASONS = 256
+    #: Least time between two "rejections so far" count lines in the log [s].
+    COUNT_LOG_PERIOD_S = 10.0
+
+    def __init__(self, logger: logging.Logger | None = None) -> None:
+        self.by_key: dict[str, int] = {}
+        self.total = 0
+        self.last_reason = ""
+        self.last_key = ""
+        self._reasons: set[tuple[str, str]] = set()
+        self._lock = threading.Lock()
+        self._log = logger or log
+        self._logged_total = 0
+        self._next_count_log = 0.0
+
+    def note(self, key: str, reason: str) -> None:
+        """Count one refused input on `key` (a payload, a request or a decoded value) and why."""
+        reason = reason[:300]
+        with self._lock:
+            k = key if (key in self.by_key or len(self.by_key) < self.MAX_KEYS) else "other"
+            self.by_key[k] = self.by_key.get(k, 0) + 1
+            self.total += 1
+            self.last_reason, self.last_key = reason, key
+            kind = (k, _reason_kind(reason))
+            first = kind not in self._reasons and len(self._reasons) < self.MAX_REASONS
+            if first:
+                self._reasons.add(kind)
+        if first:
+            self._log.warning("rejected input on %s: %s", key, reason,
+                              extra={"key": key, "reason": reason, "rejected_on_key": self.by_key[k]})
+
+    def log_counts(self) -> None:
+        """Log the counts if some rejections were not logged yet (at most every `COUNT_LOG_PERIOD_S`)."""
+        now = time.monotonic()
+        if self.total == self._logged_total or now < self._next_count_log:
+            return
+        self._next_count_log = now + self.COUNT_LOG_PERIOD_S
+        with self._lock:
+            counts = dict(self.by_key)
+            self._logged_total = self.total
+        self._log.warning("rejected inputs so far: %d", self._logged_total,
+                          extra={"rejected": ",".join(f"{k}={v}" for k, v in counts.items()),
+                                 "last_reason": self.last_reason})
+
+    def details(self) -> dict[str, int | str]:
+        """Status details: `rejected` total, `rejected:<key>` per key, `rejected_last_reason` (and its key)."""
+        with self._lock:
+            out: dict[str, int | str] = {"rejected": self.total}
+            out.update({f"rejected:{k}": v for k, v in self.by_key.items()})
+            if self.total:
+                out["rejected_last_reason"] = self.last_reason
+                out["rejected_last_key"] = self.last_key
+        return out
+
+
+def _reason_kind(reason: str) -> str:
+    """What makes two reasons "the same" for the log: the text without its numbers and field paths."""
+    head = reason.split(" - at ", 1)[0]
+    return "".join("#" if c.isdigit() else c for c in head)[:120]
+
+
+def describe(err: BaseException) -> str:
+    """A one-line reason for a refused input (exception type and message)."""
+    text = str(err).strip() or type(err).__name__
+    return text if isinstance(err, msgspec.DecodeError | msgspec.ValidationError) else f"{type(err).__name__}: {text}"
 
 
 class Received(Generic[T]):
@@ -56,14 +134,19 @@ class Latest(Generic[T]):
         self._seen = 0
         #: Set after every delivery (live event-driven loops wait on it; None = nobody waits).
         self.notify: threading.Event | None = None
+        #: Where refused payloads are counted (the bus's; None = only `rejected`).
+        self.rejections: Rejections | None = None
 
     def offer(self, key: str, payload: bytes, recv_ns: int) -> None:
-        """Transport side: decode and keep (malformed payloads are counted, never raised)."""
+        """Transport side: decode and keep (any failure is counted, never raised: it runs on the transport's
+        thread, an exception there would be lost or kill the callback)."""
         try:
             msg = codec.decode(payload, self.typ)
-        except (msgspec.DecodeError, msgspec.ValidationError) as err:
+        except Exception as err:  # every input failure is counted, none may escape
             self.rejected += 1
-            if self.rejected in (1, 10, 100, 1000):
+            if self.rejections is not None:
+                self.rejections.note(key, f"{self.typ.__name__}: {describe(err)}")
+            elif self.rejected in (1, 10, 100, 1000):
                 log.warning("rejected malformed %s on %s (%d so far): %s", self.typ.__name__, key, self.rejected, err)
             return
         self._item = Received(key, msg, recv_ns)
@@ -104,15 +187,19 @@ class Inbox(Generic[T]):
         self.last: Received[T] | None = None
         #: Set after every delivery (live event-driven loops wait on it; None = nobody waits).
         self.notify: threading.Event | None = None
+        #: Where refused payloads are counted (the bus's; None = only `rejected`).
+        self.rejections: Rejections | None = None
 
     def offer(self, key: str, payload: bytes, recv_ns: int) -> None:
-        """Transport side: decode and append."""
+        """Transport side: decode and append (any failure counted, never raised)."""
         try:
             msg = codec.decode(payload, self.typ)
-        except (msgspec.DecodeError, msgspec.ValidationError) as err:
+        except Exception as err:  # every input failure is counted, none may escape
             self.rejected += 1
-            if self.rejected in (1, 10, 100, 1000):
-                log.warning("rejected malformed %s on %s: %s", self.typ.__name__, key, err)
+            if self.rejections is not None:
+                self.rejections.note(key, f"{self.typ.__name__}: {describe(err)}")
+            elif self.rejected in (1, 10, 100, 1000):
+                log.warning("rejected malformed %s on %s (%d so far): %s", self.typ.__name__, key, self.rejected, err)
             return
         self.put_local(key, msg, recv_ns)
 
@@ -158,6 +245,8 @@ class Bus(Protocol):
     """What a node may do with the outside world."""
 
     clock: Clock
+    #: Refused inputs of this process (payloads, requests, implausible values), reported in its status.
+    rejections: Rejections
 
     def publisher(self, key: str) -> Publisher:
         """A publisher on `key`."""
@@ -171,8 +260,10 @@ class Bus(Protocol):
         """A FIFO subscription on `key` (may be a pattern)."""
         ...
 
-    def queryable(self, key: str, req_type: type[T], handler: Callable[[T], msgspec.Struct]) -> None:
-        """Serve queries on `key`; `handler` runs on the node thread from `poll_queries`."""
+    def queryable(self, key: str, req_type: type[T], handler: Callable[[T], msgspec.Struct],
+                  reject: Callable[[str], msgspec.Struct] | None = None) -> None:
+        """Serve queries on `key`; `handler` runs on the node thread from `poll_queries`. `reject(reason)` makes
+        the typed reply to a request that cannot be decoded or is out of bounds (None: an error reply)."""
         ...
 
     def poll_queries(self) -> int:
@@ -247,6 +338,7 @@ class LocalBus:
         self.taps: list[Callable[[str, msgspec.Struct, int], None]] = []
         self._match_cache: dict[str, list[Latest | Inbox]] = {}  # type: ignore[type-arg]
         self._generation = 0  # bumped on every new subscription (publishers re-match then)
+        self.rejections = Rejections()
 
     def publisher(self, key: str) -> LocalPublisher:
         """A publisher on a concrete key."""
@@ -284,8 +376,9 @@ class LocalBus:
         for tap in self.taps:
             tap(key, msg, now)
 
-    def queryable(self, key: str, req_type: type[T], handler: Callable[[T], msgspec.Struct]) -> None:
-        """Register a handler callable through `query`."""
+    def queryable(self, key: str, req_type: type[T], handler: Callable[[T], msgspec.Struct],
+                  reject: Callable[[str], msgspec.Struct] | None = None) -> None:
+        """Register a handler callable through `query` (typed requests in-process: nothing to reject)."""
         self._handlers[key] = (req_type, handler)
 
     def poll_queries(self) -> int:

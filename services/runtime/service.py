@@ -165,6 +165,10 @@ class StatusPublisher:
             return
         self._next = now + self.period_ns
         state, message, details = self.node.status()
+        rejections = getattr(self.bus, "rejections", None)
+        if rejections is not None:  # refused inputs of the whole process: per key, with the last reason
+            details = {**details, **rejections.details()}
+            rejections.log_counts()
         s = self.stats
         self.pub.put(
             ServiceStatus(

@@ -11,6 +11,7 @@ import json
 import logging
 import threading
 from collections.abc import Callable, Sequence
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TypeVar
@@ -20,7 +21,7 @@ import zenoh
 
 from services.interfaces import codec
 from services.interfaces.keys import Keys
-from services.runtime.bus import Inbox, Latest
+from services.runtime.bus import Inbox, Latest, Rejections, describe
 from services.runtime.clock import Clock, WallClock
 
 T = TypeVar("T", bound=msgspec.Struct)
@@ -146,7 +147,9 @@ class ZenohBus:
         self.keys = keys
         self.session = zenoh.open(make_config(opts))
         self._decl: list[object] = []
-        self._queryables: list[tuple[object, type, Callable]] = []  # type: ignore[type-arg]
+        self._queryables: list[tuple[object, type, Callable, Callable | None]] = []  # type: ignore[type-arg]
+        #: Every refused payload, request and value of this process (reported in its ServiceStatus).
+        self.rejections = Rejections(log)
         self._alive: set[tuple[str, str]] = set()
         self._alive_lock = threading.Lock()
         self.alive_events: list[tuple[int, str, str, bool]] = []
@@ -199,9 +202,21 @@ class ZenohBus:
 
     def _subscribe(self, key: str, holder: Latest | Inbox) -> None:  # type: ignore[type-arg]
         clock = self.clock
+        holder.rejections = self.rejections
+        rejections = self.rejections
 
         def on_sample(sample: zenoh.Sample) -> None:
-            holder.offer(str(sample.key_expr), sample.payload.to_bytes(), clock.now_ns())
+            recv_ns = clock.now_ns()
+            try:
+                payload = sample.payload
+                if len(payload) > codec.MAX_PAYLOAD_BYTES:  # refused before it is even copied out of Zenoh
+                    holder.rejected += 1
+                    rejections.note(str(sample.key_expr),
+                                    f"payload of {len(payload)} bytes exceeds {codec.MAX_PAYLOAD_BYTES}")
+                    return
+                holder.offer(str(sample.key_expr), payload.to_bytes(), recv_ns)
+            except Exception as err:  # the transport's thread must never see an input's failure
+                rejections.note(key, describe(err))
 
         self._decl.append(self.session.declare_subscriber(key, on_sample))
 
@@ -227,32 +242,83 @@ class ZenohBus:
         self._decl.append(self.session.declare_subscriber(key, on_sample))
 
     # ---- queries ---------------------------------------------------------------------------------------------
-    def queryable(self, key: str, req_type: type[T], handler: Callable[[T], msgspec.Struct]) -> None:
-        """Queue queries on `key`; they are answered by `handler` on the node thread in `poll_queries`."""
+    def queryable(self, key: str, req_type: type[T], handler: Callable[[T], msgspec.Struct],
+                  reject: Callable[[str], msgspec.Struct] | None = None) -> None:
+        """Queue queries on `key`; they are answered by `handler` on the node thread in `poll_queries`.
+
+        A request that cannot be decoded or breaks its type's bounds is answered with `reject(reason)` (a typed
+        "not applied" reply) or, without `reject`, an error reply. A handler may return a `Future` of its reply
+        (work that must not run on the loop thread): the query is answered when it completes.
+        """
         q = self.session.declare_queryable(key, zenoh.handlers.FifoChannel(64))
-        self._queryables.append((q, req_type, handler))
+        self._queryables.append((q, req_type, handler, reject))
 
     def poll_queries(self) -> int:
-        """Serve every pending query (node thread). Malformed requests get an error reply."""
+        """Serve every pending query (node thread). Nothing a request does escapes: a malformed one is counted
+        and refused, a failing handler is logged and answered with an error."""
         served = 0
-        for q, req_type, handler in self._queryables:
+        for q, req_type, handler, reject in self._queryables:
             while (query := q.try_recv()) is not None:  # type: ignore[attr-defined]
                 served += 1
                 try:
-                    payload = query.payload.to_bytes() if query.payload is not None else b"{}"
-                    req = codec.decode(payload or b"{}", req_type)
-                except (msgspec.DecodeError, msgspec.ValidationError) as err:
-                    query.reply_err(json.dumps({"ok": False, "message": f"malformed request: {err}"}).encode())
+                    self._serve(query, req_type, handler, reject)
+                except Exception:  # replying itself failed (querier gone): the loop goes on
+                    log.debug("reply to a query failed", exc_info=True)
                     query.drop()
-                    continue
-                try:
-                    reply = handler(req)
-                    query.reply(query.key_expr, codec.encode(reply), encoding=zenoh.Encoding.APPLICATION_JSON)
-                except Exception as err:  # a handler bug must not kill the node loop
-                    log.exception("query handler on %s failed", query.key_expr)
-                    query.reply_err(json.dumps({"ok": False, "message": f"internal error: {err}"}).encode())
-                query.drop()
         return served
+
+    def _serve(self, query: zenoh.Query, req_type: type, handler: Callable, reject: Callable | None) -> None:  # type: ignore[type-arg]
+        key = str(query.key_expr)
+        try:
+            zb = query.payload
+            if zb is not None and len(zb) > codec.MAX_PAYLOAD_BYTES:
+                raise codec.PayloadRejected(f"payload of {len(zb)} bytes exceeds {codec.MAX_PAYLOAD_BYTES}")
+            payload = zb.to_bytes() if zb is not None else b""
+            req = codec.decode(payload or b"{}", req_type)
+        except Exception as err:  # RecursionError, MemoryError... are refusals too
+            reason = f"malformed {req_type.__name__}: {describe(err)}"
+            self.rejections.note(key, reason)
+            self._reply_rejected(query, reject, reason)
+            return
+        try:
+            reply = handler(req)
+        except Exception as err:  # a handler bug must not kill the node loop
+            log.exception("query handler on %s failed", key)
+            query.reply_err(json.dumps({"ok": False, "message": f"internal error: {err}"}).encode())
+            query.drop()
+            return
+        if isinstance(reply, Future):  # answered when the work is done (from whichever thread completes it)
+            reply.add_done_callback(lambda f: self._reply_future(query, key, f))
+            return
+        query.reply(query.key_expr, codec.encode(reply), encoding=zenoh.Encoding.APPLICATION_JSON)
+        query.drop()
+
+    def _reply_future(self, query: zenoh.Query, key: str, fut: Future) -> None:  # type: ignore[type-arg]
+        try:
+            err = fut.exception()
+            if err is None:
+                query.reply(query.key_expr, codec.encode(fut.result()), encoding=zenoh.Encoding.APPLICATION_JSON)
+            else:
+                log.error("deferred query handler on %s failed", key, exc_info=err)
+                query.reply_err(json.dumps({"ok": False, "message": f"internal error: {err}"}).encode())
+        except Exception:  # the querier may be gone
+            log.debug("deferred reply failed", exc_info=True)
+        finally:
+            query.drop()
+
+    @staticmethod
+    def _reply_rejected(query: zenoh.Query, reject: Callable | None, reason: str) -> None:  # type: ignore[type-arg]
+        body = None
+        if reject is not None:
+            try:
+                body = codec.encode(reject(reason))
+            except Exception:  # fall back to the plain error reply
+                log.exception("reject reply failed")
+        if body is not None:
+            query.reply(query.key_expr, body, encoding=zenoh.Encoding.APPLICATION_JSON)
+        else:
+            query.reply_err(json.dumps({"ok": False, "message": reason}).encode())
+        query.drop()
 
     def query(self, key: str, req: msgspec.Struct, reply_type: type[T], timeout_s: float = 1.0) -> list[T]:
         """Send a query and collect the decoded OK replies (errors raise `QueryError`)."""
