@@ -25,6 +25,8 @@ class FakeOds:
     """Publishes sat1's state at 100 Hz on a straight line p(t) = p0 + v·t (R frame) until told otherwise."""
 
     def __init__(self, tap: ZenohTap) -> None:
+        # an ODS is alive while it publishes (the controller ignores states from a publisher that is not)
+        self.token = tap.session.liveliness().declare_token("emu/alive/ods/ods")
         self.pub = tap.session.declare_publisher("emu/sat/sat1/state")
         self.p0 = np.array([0.2, 0.0, 0.0])
         self.v = np.zeros(3)

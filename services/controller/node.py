@@ -36,7 +36,7 @@ from services.interfaces.messages import (
     Vector3,
 )
 from services.interfaces.scenario import Robot, Scenario
-from services.runtime.bus import Bus, Latest
+from services.runtime.bus import Bus, Latest, Received
 from services.runtime.service import Node, arrived_this_period
 
 log = logging.getLogger("orbitemu.controller")
@@ -45,6 +45,14 @@ log = logging.getLogger("orbitemu.controller")
 TARGET_EVERY = 5
 #: Run states of the ODS in which the controller holds instead of tracking.
 HOLD_RUN_STATES = ("paused", "stopped")
+#: How far a satellite state's stamp may lie after its receipt [s]: the two lab machines' clocks agree to well
+#: under a millisecond when synchronised (docs/fault_tolerance.md); more is a wrong clock or a forged stamp.
+STAMP_AHEAD_TOLERANCE_S = 0.05
+#: How far before its receipt a stamp may lie and still be a plausible clock [s] (older but plausible states
+#: are accepted and held as stale by the core; this bound only flags absurd clocks).
+STAMP_BEHIND_TOLERANCE_S = 10.0
+#: The liveliness identity of the only publisher of satellite states.
+ODS_PEER = ("ods", "ods")
 
 
 def ik_gains(g: object) -> IKGains:
@@ -176,7 +184,8 @@ class ControllerNode(Node):
         self._estop = bus.latest(keys.estop, EStop)
         self._pub_state = bus.publisher(keys.robot_state(robot_id))
         self._pub_target = bus.publisher(keys.robot_target(robot_id))
-        bus.queryable(keys.robot_gains(robot_id), GainsRequest, self.gains_query)
+        bus.queryable(keys.robot_gains(robot_id), GainsRequest, self.gains_query,
+                     reject=lambda reason: GainsReply(ok=False, gains=gains_msg(self.solver.gains), message=reason))
         self.cycle = 0
         self.overruns = 0
         self._last_ns: int | None = None
@@ -185,6 +194,8 @@ class ControllerNode(Node):
         self.latency_s = 0.0
         self.last_output = None
         self._mode, self._reason = "holding", "no_target"
+        self._checked: object = None  # the newest satellite-state delivery already checked
+        self._accepted: Received[SatelliteState] | None = None  # the newest one that passed the checks
         log.info("controller ready", extra={"robot": robot_id, "satellite": self.sat.id,
                                             "solver": self.solver.name, "q0": np.round(q0, 4).tolist()})
 
@@ -206,13 +217,15 @@ class ControllerNode(Node):
         return GainsReply(ok=True, gains=gains_msg(new))
 
     # ---- the cycle --------------------------------------------------------------------------------------------
-    def _target(self, st: SatelliteState) -> Target:
+    def _target(self, st: SatelliteState, recv_ns: int | None = None) -> Target:
         """The satellite state as a TCP target in the base frame. Its velocity feeds the latency feed-forward
-        only while the scenario clock runs: a loaded or paused satellite does not move."""
+        only while the scenario clock runs: a loaded or paused satellite does not move. The target is valid at
+        its stamp, but never later than its receipt: a stamp from the future cannot make it fresher."""
         R = self._base_R_R
         moving = st.run_state == "running"
+        stamp_ns = st.timestamp.to_ns()
         return Target(
-            stamp_s=st.timestamp.to_s(),
+            stamp_s=st.timestamp.to_s() if recv_ns is None or stamp_ns <= recv_ns else recv_ns * 1e-9,
             base_T_tcp=self.base_T_R * pose_se3(st.pose),
             linear_velocity_base=R.dot(vec(st.twist.linear)) if moving else np.zeros(3),  # = R @ v (same BLAS call)
             angular_velocity_base=R.dot(vec(st.twist.angular)) if moving else np.zeros(3),
@@ -225,6 +238,29 @@ class ControllerNode(Node):
     def ready(self, period_start_ns: int) -> bool:
         """The ODS state of this period has arrived."""
         return arrived_this_period(self._sat_state.get(), period_start_ns, self.rate_hz)
+
+    def _state_input(self, now_ns: int) -> Received[SatelliteState] | None:
+        """The newest satellite state that may be tracked: freshness is the receiver's business (receive time),
+        the sender's stamp must be plausible against it, and only a live ODS's states count (a state arriving
+        while the ODS has no liveliness token is ignored and counted)."""
+        rec = self._sat_state.get()
+        if rec is None or rec is self._checked:
+            return self._accepted
+        self._checked = rec
+        latency_s = (rec.recv_ns - rec.msg.timestamp.to_ns()) * 1e-9
+        problem = ""
+        alive = self.bus.alive_peers()
+        if alive is not None and ODS_PEER not in alive:
+            problem = "publisher not alive (no ods liveliness token)"
+        elif latency_s < -STAMP_AHEAD_TOLERANCE_S:
+            problem = f"stamp {-latency_s:.3g} s after its receipt (allowed {STAMP_AHEAD_TOLERANCE_S} s)"
+        elif latency_s > STAMP_BEHIND_TOLERANCE_S:
+            problem = f"stamp {latency_s:.3g} s before its receipt (allowed {STAMP_BEHIND_TOLERANCE_S} s)"
+        if problem:
+            self.bus.rejections.note(rec.key, f"SatelliteState: {problem}")
+            return self._accepted
+        self._accepted = rec
+        return rec
 
     def tick(self, now_ns: int) -> None:
         """Read the robot, solve, command, publish."""
@@ -243,13 +279,13 @@ class ControllerNode(Node):
                 log.info("e-stop released", extra={"source": es.msg.source})
             self._estop_engaged = es.msg.engaged
         meas = self.backend.read()
-        rec = self._sat_state.get()
+        rec = self._state_input(now_ns)
         target = None
         hold = ""
         if rec is not None:
             st = rec.msg
-            target = self._target(st)
-            fresh = now_s - st.timestamp.to_s() <= self.robot_cfg.safety.stale_timeout_s
+            target = self._target(st, rec.recv_ns)
+            fresh = (now_ns - rec.recv_ns) * 1e-9 <= self.robot_cfg.safety.stale_timeout_s
             if st.run_state in HOLD_RUN_STATES and fresh:  # a stale state says nothing: the core reports stale
                 hold = "paused"
             ws = st.wrench_stamp.to_ns() if st.wrench_stamp is not None else -1
