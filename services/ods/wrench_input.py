@@ -207,7 +207,9 @@ class ContactPackets:
         q = self._queue[index]
         q.append([t_from, duration, f * self.force_scale, t * self.torque_scale])
         if len(q) > 1 and q[-2][0] > t_from:  # keep start order (a packet overtaken in transport)
-            q[:] = deque(sorted(q, key=lambda e: e[0]))
+            ordered = sorted(q, key=lambda e: e[0])
+            q.clear()
+            q.extend(ordered)
         return True
 
     def take(self, index: int, t0_s: float, step_s: float) -> tuple[np.ndarray, np.ndarray] | None:
