@@ -19,10 +19,11 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
+from services.interfaces import codec
 from services.interfaces.lab import resolve_lab_path
 from services.interfaces.scenario import load_scenario, resolve_scenario_path
 from services.recorder.writer import COMPRESSIONS, RecordingWriter, attachments_for
-from services.runtime.bus import key_matches
+from services.runtime.bus import Rejections, key_matches
 from services.runtime.service import Node, ServiceConfig, run_node_service
 from services.runtime.zenoh_bus import ZenohBus
 
@@ -55,6 +56,9 @@ class RecorderNode(Node):
         self.dropped = 0
         self.filtered = 0
         self.errors = 0
+        self.oversized = 0
+        #: Where refused samples are counted (the bus's, set by `make_recorder`; None = only the counters).
+        self.rejections: Rejections | None = None
 
     def wanted(self, key: str) -> bool:
         """Whether a key passes the include/exclude patterns (cached per key)."""
@@ -65,8 +69,14 @@ class RecorderNode(Node):
         return ok
 
     def on_sample(self, key: str, payload: bytes, recv_ns: int) -> None:
-        """Transport callback: hand over only (never blocks on the file)."""
+        """Transport callback: hand over only (never blocks on the file). A payload over the transport cap is
+        not queued (it would only hold memory), it is counted."""
         self.received += 1
+        if len(payload) > codec.MAX_PAYLOAD_BYTES:
+            self.oversized += 1
+            if self.rejections is not None:
+                self.rejections.note(key, f"payload of {len(payload)} bytes exceeds {codec.MAX_PAYLOAD_BYTES}")
+            return
         if len(self._q) >= self._queue_max:
             with self._lock:
                 self._q.popleft()
@@ -89,7 +99,7 @@ class RecorderNode(Node):
             try:
                 w.write_raw(key, payload, recv_ns)
                 n += 1
-            except (OSError, ValueError) as err:
+            except Exception as err:  # one sample's failure never stops the recording
                 self.errors += 1
                 if self.errors in (1, 10, 100, 1000):
                     log.error("write failed", extra={"key": key, "error": str(err), "errors": self.errors})
@@ -106,6 +116,7 @@ class RecorderNode(Node):
         return "recording", str(self.writer.parts[-1]), {
             "received": self.received, "written": self.written, "dropped": self.dropped, "filtered": self.filtered,
             "errors": self.errors, "queued": len(self._q), "parts": len(self.writer.parts),
+            "oversized": self.oversized, "clamped_times": self.writer.clamped_times,
         }
 
     def close(self) -> None:
@@ -188,6 +199,7 @@ def make_recorder(bus: ZenohBus, cfg: ServiceConfig, args: argparse.Namespace) -
         queue_max=int(opts.get("queue_max", DEFAULT_QUEUE_MAX)),
         clock_ns=bus.clock.now_ns,
     )
+    node.rejections = bus.rejections
     for pattern in node.include:  # overlapping include patterns would record a sample twice: keep them disjoint
         bus.raw_subscriber(pattern, node.on_sample)
     log.info("recording", extra={"out": out, "include": ",".join(node.include), "exclude": ",".join(node.exclude)})

@@ -63,6 +63,10 @@ _MESSAGE_OVERHEAD_B = 31
 _NEVER = 1 << 62
 
 
+#: The largest time an mcap record can hold [ns] (unsigned 64-bit).
+MAX_MCAP_TIME_NS = 2**64 - 1
+
+
 class _Stamped(msgspec.Struct):
     """Only the timestamp of any message (the rest of the payload is ignored)."""
 
@@ -258,6 +262,8 @@ class RecordingWriter:
         self._static = _static_transforms(self.attachments) if frame_transforms else []
         self.parts: list[Path] = []
         self.message_count = 0
+        #: Records whose log or publish time was outside [0, 2^64) ns and was clamped into it.
+        self.clamped_times = 0
         self._type_cache: dict[str, type[msgspec.Struct] | None] = {}
         self._closed = False
         self._open_part()
@@ -324,6 +330,12 @@ class RecordingWriter:
 
     # ---- writing ----------------------------------------------------------------------------------------------
     def _add(self, cid: int, payload: bytes, log_time_ns: int, publish_time_ns: int) -> None:
+        # mcap times are unsigned 64-bit: a stamp outside [0, 2^64) ns would fail half-way through a record and
+        # leave the open chunk unreadable, so every time is validated (clamped, counted) before mcap sees it
+        if not (0 <= log_time_ns <= MAX_MCAP_TIME_NS and 0 <= publish_time_ns <= MAX_MCAP_TIME_NS):
+            self.clamped_times += 1
+            log_time_ns = min(max(int(log_time_ns), 0), MAX_MCAP_TIME_NS)
+            publish_time_ns = min(max(int(publish_time_ns), 0), MAX_MCAP_TIME_NS)
         if self._chunk_t0 is None:
             self._chunk_t0 = log_time_ns
         self._writer.add_message(channel_id=cid, log_time=log_time_ns, data=payload, publish_time=publish_time_ns)
@@ -362,7 +374,7 @@ class RecordingWriter:
         if self.frame_transforms and typ in (m.SatelliteState, m.RobotState):
             try:  # one partial decode gives both the stamp and the pose
                 part = codec.decode(payload, _SatPose if typ is m.SatelliteState else _RobotPose)
-            except (msgspec.DecodeError, msgspec.ValidationError):
+            except Exception:  # whatever the payload does, it is kept as evidence, without a pose
                 part = None
         pub = publish_time_ns
         if pub is None:
@@ -372,7 +384,7 @@ class RecordingWriter:
                 try:
                     stamp = codec.decode(payload, _Stamped).timestamp
                     pub = stamp.to_ns() if stamp is not None else log_time_ns
-                except (msgspec.DecodeError, msgspec.ValidationError):
+                except Exception:  # not decodable (nested, over the caps, ...): log time
                     pub = log_time_ns
         self._add(self._channel(key, typ), payload, log_time_ns, pub)
         if part is not None:
