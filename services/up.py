@@ -236,8 +236,12 @@ class Supervisor:
         log.error("service exited", extra={"child": c.name, "code": c.exit_code, "last_output": tail[-600:]})
         if c.service != "ods":
             reply = self.ods("pause", reason=f"supervisor: {c.name} exited with code {c.exit_code}", timeout_s=1.0)
-            if reply is not None:
+            if reply is not None and reply.ok and reply.state == "paused":
                 log.warning("scenario paused", extra={"state": reply.state, "reason": reply.pause_reason})
+            elif reply is not None:  # not running (loaded, stopped) or refused: say so, never "paused"
+                log.warning("scenario not paused", extra={"state": reply.state, "reply": reply.message})
+            else:
+                log.error("scenario not paused: the ODS did not answer")
         else:
             log.warning("the ODS is gone: the controllers hold on the stale target; restart the scenario")
         self._publish_status(f"{c.name} exited ({c.exit_code})")

@@ -321,3 +321,30 @@ def test_far_future_state_from_a_dead_ods_does_not_move_the_robot() -> None:
     run(round(stale_after * node.rate_hz) + 2)
     assert node.last_output.mode == "holding" and node.last_output.hold_reason == "stale_target"
     assert bus.rejections.total == 2
+
+
+# ---- supervisor --------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("reply", "says"),
+    [
+        (m.OdsControlReply(ok=True, state="paused", pause_reason="supervisor: x"), "scenario paused"),
+        (m.OdsControlReply(ok=False, state="loaded", message="not running (state is loaded)"), "scenario not paused"),
+        (m.OdsControlReply(ok=False, state="running", message="refused"), "scenario not paused"),
+        (None, "scenario not paused"),
+    ],
+)
+def test_supervisor_says_paused_only_when_the_ods_paused(reply: m.OdsControlReply | None, says: str,
+                                                         caplog: pytest.LogCaptureFixture) -> None:
+    """Truth: the ODS's reply — the supervisor logged "scenario paused" even when the ODS refused."""
+    from services.up import Child, Supervisor
+
+    sup = Supervisor.__new__(Supervisor)  # only the reporting path: no processes, no session
+    sup.children, sup.scenario_name, sup.endpoint, sup.dashboard_url = [], "collision", "", ""
+    sup.ods = lambda *a, **k: reply  # type: ignore[method-assign]
+    sup.status_pub = type("P", (), {"put": lambda self, msg: None})()
+    with caplog.at_level(logging.INFO, logger="orbitemu"):
+        sup.on_child_exit(Child("controller/robot_1", "controller", "robot_1", [], exit_code=1))
+    msgs = [r.getMessage() for r in caplog.records]
+    assert any(x.startswith(says) for x in msgs) and (says == "scenario paused" or "scenario paused" not in msgs)
