@@ -348,3 +348,70 @@ def test_supervisor_says_paused_only_when_the_ods_paused(reply: m.OdsControlRepl
         sup.on_child_exit(Child("controller/robot_1", "controller", "robot_1", [], exit_code=1))
     msgs = [r.getMessage() for r in caplog.records]
     assert any(x.startswith(says) for x in msgs) and (says == "scenario paused" or "scenario paused" not in msgs)
+
+
+# ---- scenario loads ----------------------------------------------------------------------------------------------
+
+
+def test_scenario_loads_only_from_allowed_folders(tmp_path: Path) -> None:
+    """Truth: the allow-list spec — names resolve in scenarios/ (then the extra folders), paths only inside an
+    allowed folder; devices, other folders, `..` escapes, symlinks out, non-.toml and oversized files are refused
+    before anything is read."""
+    from services.interfaces.scenario import SCENARIO_DIR
+    from services.ods.scenario_loader import MAX_SCENARIO_BYTES, ScenarioLoader, ScenarioNotAllowedError
+
+    extra = tmp_path / "lab_scenarios"
+    extra.mkdir()
+    (extra / "mine.toml").write_text((SCENARIO_DIR / "collision.toml").read_text())
+    (extra / "huge.toml").write_bytes(b"#" * (MAX_SCENARIO_BYTES + 1))
+    (extra / "out.toml").symlink_to("/dev/zero")
+    outside = tmp_path / "elsewhere.toml"
+    outside.write_text((SCENARIO_DIR / "collision.toml").read_text())
+    loader = ScenarioLoader(dirs=[extra])
+    assert loader.resolve("collision") == (SCENARIO_DIR / "collision.toml").resolve()
+    assert loader.resolve("collision.toml") == loader.resolve(str(SCENARIO_DIR / "collision.toml"))
+    assert loader.resolve("mine") == (extra / "mine.toml").resolve()
+    assert loader.read("mine").satellite[0].id == load_scenario("collision").satellite[0].id
+    for name, why in [
+        ("/dev/zero", "outside the allowed folders"),
+        (str(outside), "outside the allowed folders"),
+        (str(SCENARIO_DIR / ".." / "pyproject.toml"), "outside the allowed folders"),
+        (str(extra / "out.toml"), "outside the allowed folders"),  # the symlink resolves to /dev/zero
+        (str(extra / "huge.toml"), "more than"),
+        (str(SCENARIO_DIR / "README.md"), ".toml file|No such file"),
+        ("nope", "not found"),
+        ("", "no scenario"),
+    ]:
+        with pytest.raises(ScenarioNotAllowedError, match=why):
+            loader.read(name)
+    assert ScenarioLoader(files=[outside]).resolve(str(outside)) == outside.resolve()  # the file it started with
+
+
+@pytest.mark.live
+def test_live_load_of_a_device_is_refused_and_counted(tmp_path: Path) -> None:
+    """Regression: `ctl load /dev/zero` was read on the ODS loop thread (blocked it 1.47 s). Now it is refused
+    without being opened, counted in the ODS status, and an allowed load still works (read off the loop)."""
+    from tests.support import Proc, ZenohTap, orbitemu
+
+    port = free_port()
+    ods = Proc(orbitemu("ods", "--scenario", "collision", "--listen", f"tcp/127.0.0.1:{port}"))
+    tap = None
+    try:
+        tap = ZenohTap(f"tcp/127.0.0.1:{port}")
+        tap.wait_alive(["ods/ods"], 60)
+        bad = tap.query("emu/ods/control", m.OdsControlRequest(command="load", scenario="/dev/zero"), m.OdsControlReply)
+        assert not bad.ok and "outside the allowed folders" in bad.message, bad
+        good = tap.query("emu/ods/control", m.OdsControlRequest(command="load", scenario="collision"),
+                         m.OdsControlReply, timeout_s=10.0)
+        assert good.ok and good.state == "loaded" and good.scenario == "collision", good
+
+        def counted() -> bool:
+            st = tap.last("emu/status/ods/ods")
+            return st is not None and st.details.get("rejected:emu/ods/control") == 1  # type: ignore[attr-defined]
+
+        wait_until(counted, 5, "the refused load counted in the ODS status")
+        assert "/dev/zero" in str(tap.last("emu/status/ods/ods").details["rejected_last_reason"])  # type: ignore
+    finally:
+        if tap is not None:
+            tap.close()
+        assert ods.stop() in (0, -15), ods.text()[-2000:]

@@ -14,7 +14,9 @@ loop like an operator's hand.
 from __future__ import annotations
 
 import logging
+from concurrent.futures import Future
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -33,8 +35,9 @@ from services.interfaces.messages import (
     Vector3,
     Wrench,
 )
-from services.interfaces.scenario import Scenario, load_scenario
+from services.interfaces.scenario import Scenario
 from services.ods.engine import OdsEngine, SatelliteSpec
+from services.ods.scenario_loader import ScenarioLoader
 from services.ods.wrench_input import ContactPackets, Push, PushSchedule, WrenchInput
 from services.runtime.bus import Bus, Inbox
 from services.runtime.service import Node, arrived_this_period
@@ -95,6 +98,9 @@ class OdsNode(Node):
         self.pause_reason = ""
         #: Start by itself once every peer is alive (`orbitemu ods --start`).
         self.autostart = False
+        #: Where live "load" requests may read scenarios from (the service adds its config's allow-list).
+        self.loader = ScenarioLoader(files=[p] if (p := Path(scenario_name)).suffix == ".toml" else [])
+        self._pending_load: tuple[str, Future[Scenario], Future[OdsControlReply]] | None = None
         self._load(scenario, scenario_name)
         bus.queryable(keys.ods_control, OdsControlRequest, self.control,
                       reject=self._refused)
@@ -175,8 +181,9 @@ class OdsNode(Node):
             reason += f" (allowed: {', '.join(ODS_COMMANDS)})"
         return self._reply(False, reason)
 
-    def control(self, req: OdsControlRequest) -> OdsControlReply:
-        """load / start / pause / resume / reset / stop / status; replies with the state after the command."""
+    def control(self, req: OdsControlRequest) -> OdsControlReply | Future[OdsControlReply]:
+        """load / start / pause / resume / reset / stop / status; replies with the state after the command (live,
+        a load replies later: see `_request_load`)."""
         cmd = req.command
         if cmd not in ODS_COMMANDS:
             return self._reply(False, f"unknown command {cmd!r} (allowed: {', '.join(ODS_COMMANDS)})")
@@ -184,14 +191,7 @@ class OdsNode(Node):
         if cmd == "status":
             return self._reply(True)
         if cmd == "load":
-            if self.run_state == "running":
-                return self._reply(False, "pause or stop before loading another scenario")
-            try:
-                sc = load_scenario(req.scenario or self.scenario_name)
-            except (ValueError, FileNotFoundError) as err:
-                return self._reply(False, str(err))
-            self._load(sc, req.scenario or self.scenario_name)
-            return self._reply(True, f"loaded {self.scenario_name}")
+            return self._request_load(req.scenario or self.scenario_name)
         if cmd in ("start", "resume"):
             if self.run_state == "running":
                 return self._reply(True, "already running")
@@ -221,6 +221,46 @@ class OdsNode(Node):
         log.info("scenario stopped", extra={"scenario_time_s": self.engine.time_s})
         return self._reply(True)
 
+    def _request_load(self, name: str) -> OdsControlReply | Future[OdsControlReply]:
+        """Load a scenario from the allowed folders. Live, the file is read on the loader's thread and the
+        reply follows once the loop has switched to it (`_finish_load`); in-process it is read right away."""
+        if self.run_state == "running":
+            return self._reply(False, "pause or stop before loading another scenario")
+        if self._pending_load is not None:
+            return self._reply(False, f"a load of {self._pending_load[0]!r} is in progress")
+        if not getattr(self.bus, "deferred_replies", False):  # simulation: no loop to protect, no deferral
+            try:
+                sc = self.loader.read(name)
+            except (ValueError, OSError) as err:
+                self.bus.rejections.note(self.keys.ods_control, f"load: {err}")
+                return self._reply(False, str(err))
+            self._load(sc, name)
+            return self._reply(True, f"loaded {self.scenario_name}")
+        reply: Future[OdsControlReply] = Future()
+        self._pending_load = (name, self.loader.submit(name), reply)
+        return reply
+
+    def _finish_load(self) -> None:
+        """Switch to a scenario read off the loop once it is there, and answer the load request."""
+        pending = self._pending_load
+        if pending is None or not pending[1].done():
+            return
+        self._pending_load = None
+        name, read, reply = pending
+        err = read.exception()
+        if err is not None:
+            self.bus.rejections.note(self.keys.ods_control, f"load: {err}")
+            reply.set_result(self._reply(False, str(err)))
+        elif self.run_state == "running":  # started while the file was read
+            reply.set_result(self._reply(False, "pause or stop before loading another scenario"))
+        else:
+            self._load(read.result(), name)
+            reply.set_result(self._reply(True, f"loaded {self.scenario_name}"))
+
+    def close(self) -> None:
+        """Stop the scenario loader's thread."""
+        self.loader.close()
+
     def _pause(self, reason: str) -> None:
         self.run_state, self.pause_reason = "paused", reason
         log.warning("scenario paused", extra={"reason": reason, "scenario_time_s": round(self.engine.time_s, 4)})
@@ -249,6 +289,8 @@ class OdsNode(Node):
     def tick(self, now_ns: int) -> None:
         """Take wrenches, integrate up to `now`, publish states."""
         now_s = now_ns * 1e-9
+        if self._pending_load is not None:
+            self._finish_load()
         if self.autostart and self.run_state == "loaded" and not self.missing_peers():
             self.autostart = False
             self.control(OdsControlRequest(command="start"))

@@ -7,6 +7,7 @@ import argparse
 from services.interfaces.keys import Keys
 from services.interfaces.scenario import load_scenario
 from services.ods.node import OdsNode
+from services.ods.scenario_loader import ScenarioLoader
 from services.runtime.service import ServiceConfig, run_node_service
 from services.runtime.zenoh_bus import ZenohBus
 
@@ -17,6 +18,10 @@ def _make(bus: ZenohBus, cfg: ServiceConfig, args: argparse.Namespace) -> OdsNod
     scenario = load_scenario(cfg.scenario)
     node = OdsNode(bus, Keys(cfg.key_prefix), scenario, cfg.scenario)
     node.autostart = bool(args.start)
+    dirs = cfg.options.get("scenario_dirs", [])
+    if not (isinstance(dirs, list) and all(isinstance(d, str) for d in dirs)):
+        raise ValueError("[options] scenario_dirs: a list of folder paths live loads may read scenarios from")
+    node.loader = ScenarioLoader(dirs, node.loader.files)
     return node
 
 

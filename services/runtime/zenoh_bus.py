@@ -150,6 +150,8 @@ class ZenohBus:
         self._queryables: list[tuple[object, type, Callable, Callable | None]] = []  # type: ignore[type-arg]
         #: Every refused payload, request and value of this process (reported in its ServiceStatus).
         self.rejections = Rejections(log)
+        #: Handlers may answer later (a `Future` reply): work that must not run on the loop thread.
+        self.deferred_replies = True
         self._alive: set[tuple[str, str]] = set()
         self._alive_lock = threading.Lock()
         self.alive_events: list[tuple[int, str, str, bool]] = []
