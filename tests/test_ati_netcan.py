@@ -23,12 +23,14 @@ from services.ftsensor.ati_netcan import (
     TORQUE_UNITS,
     AtiNetCanDriver,
     BusFaultError,
+    LateReplyPendingError,
     RawReading,
     ReplyTimeoutError,
     WrongDlcError,
     decode_status,
 )
 from services.ftsensor.sim_backend import Push, SimSensor, SimSensorParams
+from tests.support import wait_until
 
 TIMEOUT_S = 0.2  # generous: replies take ~0.1 ms, but the machine is shared and busy
 
@@ -179,7 +181,9 @@ def test_timeout_is_bounded_and_typed() -> None:
         assert reading.error.missing == [0x201] and 0x200 in reading.error.received
         assert 0.05 <= elapsed < 0.05 + 0.5
         assert np.all(np.isnan(reading.wrench_sensor))
-        assert not r.driver.poll().faulty
+        # the missing frame may still come: faulty until the bus has been quiet, then good again
+        assert isinstance(r.driver.poll().error, LateReplyPendingError)
+        wait_until(lambda: not r.driver.poll().faulty, 2.0, "a good poll once the bus is quiet")
     finally:
         r.close()
 
@@ -213,8 +217,7 @@ def test_wrong_dlc_rejected(started: Rig) -> None:
     assert r.faulty and isinstance(r.error, WrongDlcError)
     assert (r.error.arbitration_id, r.error.expected, r.error.got) == (0x200, 8, 7)
     assert len(r.error.data) == 7
-    time.sleep(0.01)
-    assert not started.driver.poll().faulty
+    wait_until(lambda: not started.driver.poll().faulty, 2.0, "a good poll once the bus is quiet")
 
 
 def test_out_of_order_replies(rig: Rig) -> None:

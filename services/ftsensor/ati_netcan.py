@@ -25,6 +25,14 @@ Robustness rules: replies are matched by arbitration ID (never by arrival order)
 replies with a wrong DLC are rejected; stale frames are drained before each request; error frames and send
 failures mark the bus as errored and `poll` recovers (re-opening the bus through `bus_factory` if one is given).
 `poll` never raises for communication faults: it returns a reading with ``faulty=True`` and the typed error.
+
+Late replies: the protocol has no sequence numbers, so a reply that arrives after its request timed out would
+look exactly like the answer to the next request. After any incomplete transaction the driver therefore sends
+nothing until the board's reply IDs have been quiet for `quiet_s` (default twice the timeout), discarding what
+arrives meanwhile; `poll` does not wait for that (it reports faulty readings until the bus is quiet). A reply
+later than the timeout plus the quiet time cannot be told from a fresh one by any driver of this protocol.
+Own frames (buses that echo what they send: python-can's `receive_own_messages`, SocketCAN loopback) are
+recognised by `Message.is_rx` and never taken as a reply. Start-up requests are retried `startup_attempts` times.
 """
 
 from __future__ import annotations
@@ -35,9 +43,12 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 import can
 import numpy as np
+
+T = TypeVar("T")
 
 __all__ = [
     "FORCE_UNITS",
@@ -49,6 +60,7 @@ __all__ = [
     "BusFaultError",
     "CalibrationError",
     "DeviceInfo",
+    "LateReplyPendingError",
     "Opcode",
     "RawReading",
     "ReplyTimeoutError",
@@ -174,6 +186,14 @@ class CalibrationError(AtiNetCanError):
         super().__init__(detail)
 
 
+class LateReplyPendingError(AtiNetCanError):
+    """A request timed out and its reply may still arrive: nothing is sent until the bus is quiet."""
+
+    def __init__(self, quiet_s: float, discarded: int) -> None:
+        super().__init__(f"waiting for {quiet_s * 1e3:.3g} ms of bus silence after a timed-out request "
+                         f"({discarded} late frames discarded so far)")
+
+
 class TareError(AtiNetCanError):
     """Too few good samples for a tare. Attributes: wanted, got, last_error."""
 
@@ -282,6 +302,8 @@ class AtiNetCanDriver:
         bus_factory: optional callable re-opening the bus after bus-off (the old bus is shut down).
         recovery_interval_s: minimum time between two recovery attempts [s].
         clock: monotonic clock [s] (injectable for tests).
+        quiet_s: bus silence required after a timed-out request before the next one [s] (None: 2 × timeout_s).
+        startup_attempts: tries of each start-up request (a lost reply during start-up is retried).
     """
 
     bus: can.BusABC
@@ -290,11 +312,18 @@ class AtiNetCanDriver:
     bus_factory: Callable[[], can.BusABC] | None = None
     recovery_interval_s: float = 0.05
     clock: Callable[[], float] = time.monotonic
+    quiet_s: float | None = None
+    startup_attempts: int = 3
     info: DeviceInfo | None = field(default=None, init=False)
     bus_errored: bool = field(default=False, init=False)
     stale_frames_dropped: int = field(default=0, init=False)
     own_echoes_skipped: int = field(default=0, init=False)
     recoveries: int = field(default=0, init=False)
+    #: Frames from the board discarded while waiting for a quiet bus (also counted in `stale_frames_dropped`).
+    late_frames_discarded: int = field(default=0, init=False)
+    startup_retries: int = field(default=0, init=False)
+    _resync: bool = field(default=False, init=False, repr=False)
+    _last_rx_s: float = field(default=0.0, init=False, repr=False)
     _last_recovery_s: float = field(default=-1e9, init=False, repr=False)
     _lock: threading.Lock = field(default_factory=threading.Lock, init=False, repr=False)
     _bias: np.ndarray = field(default_factory=lambda: np.zeros(6), init=False, repr=False)
@@ -306,6 +335,10 @@ class AtiNetCanDriver:
             raise ValueError(f"base_id must be a 7-bit value (0..0x7F), got 0x{self.base_id:X}")
         if self.timeout_s <= 0.0:
             raise ValueError(f"timeout_s must be > 0, got {self.timeout_s}")
+        if self.quiet_s is not None and self.quiet_s < 0.0:
+            raise ValueError(f"quiet_s must be >= 0, got {self.quiet_s}")
+        if self.startup_attempts < 1:
+            raise ValueError(f"startup_attempts must be >= 1, got {self.startup_attempts}")
 
     # ---------------------------------------------------------------- low level
     def can_id(self, opcode: int) -> int:
@@ -326,6 +359,52 @@ class AtiNetCanDriver:
                 self.bus_errored = True
             self.stale_frames_dropped += 1
 
+    @property
+    def quiet_time_s(self) -> float:
+        """The bus silence required after a timed-out request [s]."""
+        return 2.0 * self.timeout_s if self.quiet_s is None else self.quiet_s
+
+    def _quiet(self, block: bool) -> bool:
+        """After a timed-out request: True once the board's reply IDs have been silent for `quiet_time_s` since
+        the timeout or the last frame's arrival (late replies are discarded meanwhile). Without `block` it only
+        takes what is queued; with it, it waits at most 10 quiet times."""
+        quiet = self.quiet_time_s
+        give_up = self.clock() + (10.0 * quiet if block else 0.0)
+        while True:
+            self._take_late(0.0)
+            now = self.clock()
+            left = self._last_rx_s + quiet - now
+            if left <= 0.0:
+                self._resync = False
+                return True
+            if not block or now >= give_up:
+                return False
+            self._take_late(min(left, give_up - now))
+
+    def _take_late(self, timeout_s: float) -> None:
+        """Discard what is queued (timeout 0) or the next frame within `timeout_s`; a frame from the board moves
+        the start of the quiet time to its arrival."""
+        while True:
+            try:
+                msg = self.bus.recv(timeout_s)
+            except can.CanError as exc:
+                self.bus_errored = True
+                raise BusFaultError(f"receive failed: {exc}") from exc
+            if msg is None:
+                return
+            if msg.is_error_frame:
+                self.bus_errored = True
+                raise BusFaultError(f"error frame while waiting for a quiet bus (class 0x{msg.arbitration_id:X})",
+                                    msg.arbitration_id)
+            self.stale_frames_dropped += 1
+            if msg.is_rx and msg.arbitration_id >> 4 == self.base_id:  # a late reply: discarded, never an answer
+                self.late_frames_discarded += 1
+                # its arrival on the driver's clock (python-can stamps frames with the wall clock)
+                age = min(max(time.time() - msg.timestamp, 0.0), 1.0) if msg.timestamp > 0 else 0.0
+                self._last_rx_s = max(self._last_rx_s, self.clock() - age)
+            if timeout_s > 0.0:
+                return
+
     def _send(self, opcode: int, data: bytes = b"") -> None:
         try:
             self.bus.send(can.Message(arbitration_id=self.can_id(opcode), data=data, is_extended_id=False),
@@ -340,46 +419,61 @@ class AtiNetCanDriver:
         Raises ReplyTimeoutError, WrongDlcError or BusFaultError. Frames on other IDs are ignored (counted as stale).
         """
         with self._lock:
+            if self._resync and not self._quiet(block=True):
+                raise LateReplyPendingError(self.quiet_time_s, self.late_frames_discarded)
             self._drain()
-            self._send(opcode, data)
-            want = {self.can_id(s): s for s in reply_slots}
-            got: dict[int, bytes] = {}
-            # Interfaces that deliver a node's own frames (udp_multicast, SocketCAN with receive_own_messages)
-            # echo the request, which shares its ID with the first reply: skip exactly that one echo.
-            echo: tuple[int, bytes] | None = (self.can_id(opcode), bytes(data))
-            deadline = self.clock() + self.timeout_s
-            while len(got) < len(want):
-                remaining = deadline - self.clock()
-                if remaining <= 0.0:
-                    break
-                try:
-                    msg = self.bus.recv(remaining)
-                except can.CanError as exc:
-                    self.bus_errored = True
-                    raise BusFaultError(f"receive failed: {exc}") from exc
-                if msg is None:
-                    break
-                if msg.is_error_frame:
-                    self.bus_errored = True
-                    kind = "bus-off" if msg.arbitration_id & CAN_ERR_BUSOFF else "error frame"
-                    raise BusFaultError(f"{kind} (error class 0x{msg.arbitration_id:X})", msg.arbitration_id)
-                expected_dlc = REPLY_DLC.get(want.get(msg.arbitration_id, -1), -1)
-                if (echo is not None and msg.dlc != expected_dlc
-                        and (msg.arbitration_id, bytes(msg.data[: msg.dlc])) == echo):
-                    echo = None
-                    self.own_echoes_skipped += 1
-                    continue
-                slot = want.get(msg.arbitration_id)
-                if slot is None or msg.is_remote_frame or msg.is_extended_id:
-                    self.stale_frames_dropped += 1
-                    continue
-                if msg.dlc != REPLY_DLC[slot]:
-                    raise WrongDlcError(msg.arbitration_id, REPLY_DLC[slot], msg.dlc, bytes(msg.data))
-                got[msg.arbitration_id] = bytes(msg.data[: msg.dlc])
-            missing = [i for i in want if i not in got]
-            if missing:
-                raise ReplyTimeoutError(opcode, missing, got, self.timeout_s)
-            return {want[i]: d for i, d in got.items()}
+            try:
+                return self._exchange(opcode, data, reply_slots)
+            except (ReplyTimeoutError, WrongDlcError):
+                # the (rest of the) reply may still come: it must never be taken as the next request's answer
+                self._resync, self._last_rx_s = True, self.clock()
+                raise
+
+    def _exchange(self, opcode: int, data: bytes, reply_slots: tuple[int, ...]) -> dict[int, bytes]:
+        """Send the request and collect its replies (the lock is held)."""
+        self._send(opcode, data)
+        want = {self.can_id(s): s for s in reply_slots}
+        got: dict[int, bytes] = {}
+        # Interfaces that deliver a node's own frames (virtual or SocketCAN with receive_own_messages) mark
+        # them `is_rx=False`: never a reply (the calibration-select request looks exactly like its reply).
+        # For interfaces that do not mark them, skip one echo of the request that cannot be the reply.
+        echo: tuple[int, bytes] | None = (self.can_id(opcode), bytes(data))
+        deadline = self.clock() + self.timeout_s
+        while len(got) < len(want):
+            remaining = deadline - self.clock()
+            if remaining <= 0.0:
+                break
+            try:
+                msg = self.bus.recv(remaining)
+            except can.CanError as exc:
+                self.bus_errored = True
+                raise BusFaultError(f"receive failed: {exc}") from exc
+            if msg is None:
+                break
+            if msg.is_error_frame:
+                self.bus_errored = True
+                kind = "bus-off" if msg.arbitration_id & CAN_ERR_BUSOFF else "error frame"
+                raise BusFaultError(f"{kind} (error class 0x{msg.arbitration_id:X})", msg.arbitration_id)
+            if not msg.is_rx:  # our own frame, echoed by the interface
+                self.own_echoes_skipped += 1
+                continue
+            expected_dlc = REPLY_DLC.get(want.get(msg.arbitration_id, -1), -1)
+            if (echo is not None and msg.dlc != expected_dlc
+                    and (msg.arbitration_id, bytes(msg.data[: msg.dlc])) == echo):
+                echo = None
+                self.own_echoes_skipped += 1
+                continue
+            slot = want.get(msg.arbitration_id)
+            if slot is None or msg.is_remote_frame or msg.is_extended_id:
+                self.stale_frames_dropped += 1
+                continue
+            if msg.dlc != REPLY_DLC[slot]:
+                raise WrongDlcError(msg.arbitration_id, REPLY_DLC[slot], msg.dlc, bytes(msg.data))
+            got[msg.arbitration_id] = bytes(msg.data[: msg.dlc])
+        missing = [i for i in want if i not in got]
+        if missing:
+            raise ReplyTimeoutError(opcode, missing, got, self.timeout_s)
+        return {want[i]: d for i, d in got.items()}
 
     # ---------------------------------------------------------------- commands
     def read_serial(self) -> str:
@@ -426,14 +520,26 @@ class AtiNetCanDriver:
         return np.array([sg0, sg1, sg2, sg3, sg4, sg5], dtype=np.int64), status
 
     # ---------------------------------------------------------------- start-up, scaling, tare
+    def _retried(self, read: Callable[..., T], *args: int) -> T:
+        """One start-up request, retried up to `startup_attempts` times on a lost, late or malformed reply."""
+        for attempt in range(1, self.startup_attempts + 1):
+            try:
+                return read(*args)
+            except (ReplyTimeoutError, WrongDlcError, LateReplyPendingError):
+                if attempt == self.startup_attempts:
+                    raise
+                self.startup_retries += 1
+        raise AssertionError("unreachable")
+
     def start(self, calibration_index: int = 0, tare_samples: int = 100) -> DeviceInfo:
-        """Start-up: serial → firmware → calibration → matrix rows → counts → units → tare."""
-        serial = self.read_serial()
-        firmware = self.read_firmware()
-        cal = self.select_calibration(calibration_index)
-        matrix = np.vstack([self.read_matrix_row(r) for r in range(6)])
-        cpf, cpt = self.read_counts()
-        fu, tu = self.read_units()
+        """Start-up: serial → firmware → calibration → matrix rows → counts → units → tare (each request retried
+        up to `startup_attempts` times)."""
+        serial = self._retried(self.read_serial)
+        firmware = self._retried(self.read_firmware)
+        cal = self._retried(self.select_calibration, calibration_index)
+        matrix = np.vstack([self._retried(self.read_matrix_row, r) for r in range(6)])
+        cpf, cpt = self._retried(self.read_counts)
+        fu, tu = self._retried(self.read_units)
         if not np.all(np.isfinite(matrix)) or abs(np.linalg.det(matrix)) == 0.0:
             raise CalibrationError("calibration matrix is singular or non-finite", matrix, (fu, tu))
         if fu not in FORCE_UNITS or tu not in TORQUE_UNITS:
@@ -512,6 +618,8 @@ class AtiNetCanDriver:
                 err = BusFaultError("bus fault; recovery pending")
                 return RawReading(np.zeros(6, np.int64), 0, (), nan, True, False, err, self.clock())
         try:
+            if self._resync and not self._quiet(block=False):  # never waits: the loop goes on, faulty meanwhile
+                raise LateReplyPendingError(self.quiet_time_s, self.late_frames_discarded)
             g, status = self.read_gauges()
         except AtiNetCanError as exc:
             return RawReading(np.zeros(6, np.int64), 0, (), nan, True, False, exc, self.clock())
