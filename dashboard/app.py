@@ -33,7 +33,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import msgspec
 import numpy as np
 import viser
 import zenoh
@@ -146,7 +145,7 @@ class Sampler:
             while (sample := sub.try_recv()) is not None:
                 try:
                     out.append(codec.decode(sample.payload.to_bytes(), self.typ))
-                except (msgspec.DecodeError, msgspec.ValidationError):
+                except Exception:  # any failure of one sample is counted, none reaches the render thread
                     self.rejected += 1
         return out
 

@@ -303,7 +303,7 @@ OdsCommand = Literal["status", "load", "start", "pause", "resume", "reset", "sto
 ODS_COMMANDS: tuple[str, ...] = get_args(OdsCommand)
 
 
-class OdsControlRequest(msgspec.Struct, frozen=True, gc=False):
+class OdsControlRequest(msgspec.Struct, frozen=True, gc=False, forbid_unknown_fields=True):
     """`emu/ods/control` request. `scenario` (a path or a name under scenarios/) goes with "load"."""
 
     SCHEMA: ClassVar[str] = "orbitemu.OdsControlRequest"
@@ -337,7 +337,7 @@ class Gains(msgspec.Struct, frozen=True, gc=False):
     iterations: int
 
 
-class GainsRequest(msgspec.Struct, frozen=True, gc=False):
+class GainsRequest(msgspec.Struct, frozen=True, gc=False, forbid_unknown_fields=True):
     """`emu/robot/{robot}/gains` request: "get", or "set" with the fields to change (others kept)."""
 
     SCHEMA: ClassVar[str] = "orbitemu.GainsRequest"
@@ -365,7 +365,7 @@ SensorCommand = Literal["status", "tare", "clear_fault", "push"]
 SENSOR_COMMANDS: tuple[str, ...] = get_args(SensorCommand)
 
 
-class SensorCommandRequest(msgspec.Struct, frozen=True, gc=False):
+class SensorCommandRequest(msgspec.Struct, frozen=True, gc=False, forbid_unknown_fields=True):
     """`emu/ft/{sensor}/command` request: tare, clear a latched fault, or an operator push (sim backend).
 
     A push is a force of `magnitude_n` along `direction` (R axes, normalised by the sensor) at the mockup COM,

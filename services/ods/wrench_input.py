@@ -183,6 +183,8 @@ class ContactPackets:
 
     #: Interval starts remembered for de-duplication, per satellite.
     SEEN = 512
+    #: Packets queued per satellite at most (a flood while the scenario is not running cannot grow it).
+    MAX_QUEUED = 4096
 
     def __init__(self, n_sats: int, force_scale: float, torque_scale: float) -> None:
         self.force_scale, self.torque_scale = float(force_scale), float(torque_scale)
@@ -192,6 +194,7 @@ class ContactPackets:
         self.duplicates = 0
         self.late = 0
         self.skipped = 0
+        self.overflow = 0
 
     def add(self, index: int, t_from: float, duration: float, force_R: np.ndarray, torque_R: np.ndarray) -> bool:
         """Queue a packet for [t_from, t_from + duration) [s]; False if a duplicate, empty or not finite."""
@@ -205,6 +208,9 @@ class ContactPackets:
             return False
         self._seen[index].append(key)
         q = self._queue[index]
+        if len(q) >= self.MAX_QUEUED:
+            self.overflow += 1
+            return False
         q.append([t_from, duration, f * self.force_scale, t * self.torque_scale])
         if len(q) > 1 and q[-2][0] > t_from:  # keep start order (a packet overtaken in transport)
             ordered = sorted(q, key=lambda e: e[0])

@@ -23,7 +23,7 @@ from services.interfaces import codec
 from services.interfaces.lab import resolve_lab_path
 from services.interfaces.scenario import load_scenario, resolve_scenario_path
 from services.recorder.writer import COMPRESSIONS, RecordingWriter, attachments_for
-from services.runtime.bus import Rejections, key_matches
+from services.runtime.bus import Rejections, describe, key_matches
 from services.runtime.service import Node, ServiceConfig, run_node_service
 from services.runtime.zenoh_bus import ZenohBus
 
@@ -57,6 +57,8 @@ class RecorderNode(Node):
         self.filtered = 0
         self.errors = 0
         self.oversized = 0
+        self.malformed = 0
+        self._types: dict[str, type | None] = {}
         #: Where refused samples are counted (the bus's, set by `make_recorder`; None = only the counters).
         self.rejections: Rejections | None = None
 
@@ -99,12 +101,27 @@ class RecorderNode(Node):
             try:
                 w.write_raw(key, payload, recv_ns)
                 n += 1
+                self._check(key, payload)
             except Exception as err:  # one sample's failure never stops the recording
                 self.errors += 1
                 if self.errors in (1, 10, 100, 1000):
                     log.error("write failed", extra={"key": key, "error": str(err), "errors": self.errors})
         self.written += n
         return n
+
+    def _check(self, key: str, payload: bytes) -> None:
+        """Count a recorded sample that does not decode as its key's message type (it is kept as evidence)."""
+        typ = self._types.get(key, False)
+        if typ is False:
+            typ = self._types[key] = self.writer.keys.message_type(key) if len(self._types) < 4096 else None
+        if typ is None:
+            return
+        try:
+            codec.decode(payload, typ)  # type: ignore[arg-type]
+        except Exception as err:
+            self.malformed += 1
+            if self.rejections is not None:
+                self.rejections.note(key, f"recorded as received, not a valid {typ.__name__}: {describe(err)}")
 
     def tick(self, now_ns: int) -> None:
         """Drain the queue, then close the chunk if it is older than the configured age."""
@@ -116,7 +133,7 @@ class RecorderNode(Node):
         return "recording", str(self.writer.parts[-1]), {
             "received": self.received, "written": self.written, "dropped": self.dropped, "filtered": self.filtered,
             "errors": self.errors, "queued": len(self._q), "parts": len(self.writer.parts),
-            "oversized": self.oversized, "clamped_times": self.writer.clamped_times,
+            "oversized": self.oversized, "malformed": self.malformed, "clamped_times": self.writer.clamped_times,
         }
 
     def close(self) -> None:
