@@ -36,7 +36,7 @@ from services.interfaces.messages import (
     Vector3,
 )
 from services.interfaces.scenario import Robot, Scenario
-from services.runtime.bus import Bus, Latest, Received
+from services.runtime.bus import Bus, Latest
 from services.runtime.service import Node, arrived_this_period
 
 log = logging.getLogger("orbitemu.controller")
@@ -181,6 +181,7 @@ class ControllerNode(Node):
         q0 = initial_joints(self.model, base_T_tcp0, seed) if self.robot_cfg.start_at_target else seed
         self.backend: RobotBackend = backend_factory(self.model, q0)  # type: ignore[operator]
         self._sat_state = bus.latest(keys.sat_state(self.sat.id), SatelliteState)
+        self._sat_state.validate = self._plausible
         self._estop = bus.latest(keys.estop, EStop)
         self._pub_state = bus.publisher(keys.robot_state(robot_id))
         self._pub_target = bus.publisher(keys.robot_target(robot_id))
@@ -194,8 +195,6 @@ class ControllerNode(Node):
         self.latency_s = 0.0
         self.last_output = None
         self._mode, self._reason = "holding", "no_target"
-        self._checked: object = None  # the newest satellite-state delivery already checked
-        self._accepted: Received[SatelliteState] | None = None  # the newest one that passed the checks
         log.info("controller ready", extra={"robot": robot_id, "satellite": self.sat.id,
                                             "solver": self.solver.name, "q0": np.round(q0, 4).tolist()})
 
@@ -239,28 +238,19 @@ class ControllerNode(Node):
         """The ODS state of this period has arrived."""
         return arrived_this_period(self._sat_state.get(), period_start_ns, self.rate_hz)
 
-    def _state_input(self, now_ns: int) -> Received[SatelliteState] | None:
-        """The newest satellite state that may be tracked: freshness is the receiver's business (receive time),
-        the sender's stamp must be plausible against it, and only a live ODS's states count (a state arriving
-        while the ODS has no liveliness token is ignored and counted)."""
-        rec = self._sat_state.get()
-        if rec is None or rec is self._checked:
-            return self._accepted
-        self._checked = rec
-        latency_s = (rec.recv_ns - rec.msg.timestamp.to_ns()) * 1e-9
-        problem = ""
+    def _plausible(self, st: SatelliteState, recv_ns: int) -> str:
+        """Checked at the receipt of every satellite state (`Latest.validate`): freshness is the receiver's
+        business (receive time), the sender's stamp must be plausible against it, and only a live ODS's states
+        count (a state arriving while the ODS has no liveliness token is refused). "" = accepted, else why not."""
         alive = self.bus.alive_peers()
         if alive is not None and ODS_PEER not in alive:
-            problem = "publisher not alive (no ods liveliness token)"
-        elif latency_s < -STAMP_AHEAD_TOLERANCE_S:
-            problem = f"stamp {-latency_s:.3g} s after its receipt (allowed {STAMP_AHEAD_TOLERANCE_S} s)"
-        elif latency_s > STAMP_BEHIND_TOLERANCE_S:
-            problem = f"stamp {latency_s:.3g} s before its receipt (allowed {STAMP_BEHIND_TOLERANCE_S} s)"
-        if problem:
-            self.bus.rejections.note(rec.key, f"SatelliteState: {problem}")
-            return self._accepted
-        self._accepted = rec
-        return rec
+            return "publisher not alive (no ods liveliness token)"
+        latency_s = (recv_ns - st.timestamp.to_ns()) * 1e-9
+        if latency_s < -STAMP_AHEAD_TOLERANCE_S:
+            return f"stamp {-latency_s:.3g} s after its receipt (allowed {STAMP_AHEAD_TOLERANCE_S} s)"
+        if latency_s > STAMP_BEHIND_TOLERANCE_S:
+            return f"stamp {latency_s:.3g} s before its receipt (allowed {STAMP_BEHIND_TOLERANCE_S} s)"
+        return ""
 
     def tick(self, now_ns: int) -> None:
         """Read the robot, solve, command, publish."""
@@ -279,7 +269,7 @@ class ControllerNode(Node):
                 log.info("e-stop released", extra={"source": es.msg.source})
             self._estop_engaged = es.msg.engaged
         meas = self.backend.read()
-        rec = self._state_input(now_ns)
+        rec = self._sat_state.get()  # only states that passed `_plausible` at their receipt
         target = None
         hold = ""
         if rec is not None:

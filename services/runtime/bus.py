@@ -136,6 +136,21 @@ class Latest(Generic[T]):
         self.notify: threading.Event | None = None
         #: Where refused payloads are counted (the bus's; None = only `rejected`).
         self.rejections: Rejections | None = None
+        #: Optional check of a decoded message at its receipt, `validate(msg, recv_ns) -> reason` ("" = keep):
+        #: a refused message is counted and never replaces the value held (e.g. an implausible stamp).
+        self.validate: Callable[[T, int], str] | None = None
+
+    def _refused(self, key: str, msg: T, recv_ns: int) -> bool:
+        try:
+            reason = self.validate(msg, recv_ns) if self.validate is not None else ""
+        except Exception as err:  # a failing check refuses, it never lets the message through
+            reason = f"check failed: {describe(err)}"
+        if not reason:
+            return False
+        self.rejected += 1
+        if self.rejections is not None:
+            self.rejections.note(key, f"{self.typ.__name__}: {reason}")
+        return True
 
     def offer(self, key: str, payload: bytes, recv_ns: int) -> None:
         """Transport side: decode and keep (any failure is counted, never raised: it runs on the transport's
@@ -149,6 +164,8 @@ class Latest(Generic[T]):
             elif self.rejected in (1, 10, 100, 1000):
                 log.warning("rejected malformed %s on %s (%d so far): %s", self.typ.__name__, key, self.rejected, err)
             return
+        if self.validate is not None and self._refused(key, msg, recv_ns):
+            return
         self._item = Received(key, msg, recv_ns)
         self.count += 1
         if self.notify is not None:
@@ -156,6 +173,8 @@ class Latest(Generic[T]):
 
     def put_local(self, key: str, msg: T, recv_ns: int) -> None:
         """In-process side: keep an already-typed message (no serialisation)."""
+        if self.validate is not None and self._refused(key, msg, recv_ns):
+            return
         self._item = Received(key, msg, recv_ns)
         self.count += 1
         if self.notify is not None:
@@ -345,6 +364,7 @@ class LocalBus:
         return LocalPublisher(self, key)
 
     def _add(self, key: str, holder: Latest | Inbox) -> None:  # type: ignore[type-arg]
+        holder.rejections = self.rejections
         self._subs.append((key, holder))
         self._match_cache.clear()
         self._generation += 1
