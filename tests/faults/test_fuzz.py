@@ -4,8 +4,8 @@
 Asserted: no crash (every liveliness token stays, `up` exits cleanly), no robot motion (joints move < 1e-6 rad
 while the scenario is loaded but not started; the sim robots publish their measured joints), and every refused
 payload counted in the status messages: each queryable's owner counts every malformed request once, every
-service that decodes a key counts every malformed payload on it (the recorder decodes every key), and the
-controllers count the far-future / far-past stamps of genuine satellite states. Bounded: at most `PER_KEY`
+service that decodes a key counts every malformed payload on it, and the controllers count the far-future /
+far-past stamps of genuine satellite states. Bounded: at most `PER_KEY`
 payloads per key (≥ 1,000 in total), every wait bounded, about 30–60 s on a busy 2-core machine.
 """
 
@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import time
 from collections import Counter
-from pathlib import Path
 
 import msgspec
 import numpy as np
@@ -35,8 +34,7 @@ PER_KEY = 60
 MOTION_RAD = 1e-6
 REPLY: dict[type, type[msgspec.Struct]] = {m.OdsControlRequest: m.OdsControlReply, m.GainsRequest: m.GainsReply,
                                           m.SensorCommandRequest: m.SensorCommandReply}
-SERVICES = ["ods/ods", "controller/robot_1", "controller/robot_2", "ftsensor/ft_1", "ftsensor/ft_2",
-            "recorder/recorder", "supervisor/up"]
+SERVICES = ["ods/ods", "controller/robot_1", "controller/robot_2", "ftsensor/ft_1", "ftsensor/ft_2", "supervisor/up"]
 
 
 def registry_keys(keys: Keys) -> tuple[list[tuple[str, type[msgspec.Struct]]], list[tuple[str, type]]]:
@@ -58,12 +56,13 @@ def registry_keys(keys: Keys) -> tuple[list[tuple[str, type[msgspec.Struct]]], l
 
 
 def decoders(key: str) -> list[str]:
-    """The services of `up collision --headless --record` that decode `key` (the recorder decodes them all):
-    each satellite's state by its controller and both sensors (the emulated contact, `pose_source = "ods"`),
-    its wrench by the ODS, each robot's state by its own sensor, the e-stop by the controllers."""
+    """The services of `up collision --headless` that decode `key`: each satellite's state by its controller and
+    both sensors (the emulated contact, `pose_source = "ods"`), its wrench by the ODS, each robot's state by its
+    own sensor, the e-stop by the controllers. Nobody decodes targets, raw wrenches and statuses headless (the
+    dashboard and the recorder would; their counting is tested offline in tests/test_input_totality.py)."""
     sc = load_scenario("collision")
     keys = Keys()
-    out = ["recorder/recorder"]
+    out: list[str] = []
     for s in sc.satellite:
         if key == keys.sat_state(s.id):
             out += [f"controller/{s.robot}", *(f"ftsensor/{x.sensor}" for x in sc.satellite if x.sensor)]
@@ -105,7 +104,7 @@ def timing_mutations(tap: object, keys_: list[str]) -> list[Payload]:
     return out
 
 
-def test_fuzz_live_up_no_crash_no_motion_every_rejection_counted(tmp_path: Path) -> None:
+def test_fuzz_live_up_no_crash_no_motion_every_rejection_counted() -> None:
     keys = Keys()
     streams, queries = registry_keys(keys)
     stream_corpus, accepted_s = corpus(streams, PER_KEY)
@@ -116,16 +115,40 @@ def test_fuzz_live_up_no_crash_no_motion_every_rejection_counted(tmp_path: Path)
     assert {p.key for p in stream_corpus} == {k for k, _ in streams}
     assert {p.key for p in query_corpus} == {k for k, _ in queries}
     t_start = time.monotonic()
-    with running_up("collision", "--record", str(tmp_path / "fuzz.mcap")) as (up, tap, _ep):
+    with running_up("collision") as (up, tap, _ep):
         tap.wait_alive(SERVICES, 60)
+        # peers do not forward for each other: our samples reach a process only over a direct link to it, so
+        # first a probe on every key and queryable, until every decoder has counted it (the links are up)
+        pubs = {k: tap.session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK)
+                for k, _ in streams}
+        probes: Counter[tuple[str, str]] = Counter()
+
+        def probed() -> bool:
+            for k, _ in streams:
+                pubs[k].put(b"probe")
+                for svc in decoders(k):
+                    probes[(svc, k)] += 1
+            return all(rejected(tap, s, k) >= 1 for s, k in probes) and bool(probes)
+
+        try:
+            wait_until(probed, 60, "every decoder reached by a probe", poll_s=0.5)
+        except AssertionError:
+            unreached = sorted({s for s, k in probes if rejected(tap, s, k) < 1})
+            raise AssertionError(f"not reached: {unreached}; Zenoh peers of the test: "
+                                 f"{len(list(tap.session.info.peers_zid()))}\n{up.text()[-3000:]}") from None
+        query_probes: Counter[str] = Counter()
+        for k, _ in queries:
+            def answered(k: str = k) -> bool:
+                query_probes[k] += 1
+                return bool(list(tap.session.get(k, payload=b"probe", timeout=2.0)))
+
+            wait_until(answered, 60, f"a reply from {k}")
         down_before = sum(1 for _, _, alive in tap.alive_events if not alive)
         for r in ("robot_1", "robot_2"):
             wait_until(lambda r=r: len(joints(tap, r)) >= 20, 20, f"{r} publishing its joints")
         t_fuzz = time.time_ns()
         q0 = {r: joints(tap, r)[-1] for r in ("robot_1", "robot_2")}
         # ---- published keys: every payload through a blocking publisher (none lost in our own queue)
-        pubs = {k: tap.session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK)
-                for k, _ in streams}
         for p in stream_corpus:
             pubs[p.key].put(p.data)
         timing = timing_mutations(tap, [k for k, _ in streams if k != keys.estop])
@@ -137,7 +160,8 @@ def test_fuzz_live_up_no_crash_no_motion_every_rejection_counted(tmp_path: Path)
             batch = [(p, tap.session.get(p.key, payload=p.data, timeout=10.0)) for p in query_corpus[i:i + 16]]
             for p, handler in batch:
                 got = list(handler)
-                assert len(got) == 1, (p.key, p.kind, p.path, got)
+                assert len(got) == 1, (p.key, p.kind, p.path, got, list(tap.session.info.peers_zid()),
+                                       tap.last("emu/status/ods/ods"), up.text()[-3000:])
                 r = got[0]
                 if r.ok is not None:
                     rep = codec.decode(r.ok.payload.to_bytes(), REPLY[dict(queries)[p.key]])
@@ -146,7 +170,7 @@ def test_fuzz_live_up_no_crash_no_motion_every_rejection_counted(tmp_path: Path)
                 else:
                     replies["error_reply"] += 1
         # ---- every refusal counted, in the services' own status messages
-        expected: dict[tuple[str, str], int] = Counter()
+        expected: dict[tuple[str, str], int] = Counter(probes)
         for p in stream_corpus:
             for svc in decoders(p.key):
                 expected[(svc, p.key)] += 1
@@ -157,19 +181,19 @@ def test_fuzz_live_up_no_crash_no_motion_every_rejection_counted(tmp_path: Path)
         owner = {keys.ods_control: "ods/ods", keys.robot_gains("robot_1"): "controller/robot_1",
                  keys.robot_gains("robot_2"): "controller/robot_2", keys.ft_command("ft_1"): "ftsensor/ft_1",
                  keys.ft_command("ft_2"): "ftsensor/ft_2"}
+        # each malformed request counted exactly once by its owner (+ the probes: answered ones at least)
         exact = Counter((owner[p.key], p.key) for p in query_corpus)
 
         def all_counted() -> bool:
             return (all(rejected(tap, s, k) >= n for (s, k), n in expected.items())
-                    and all(rejected(tap, s, k) == n for (s, k), n in exact.items()))
+                    and all(n + 1 <= rejected(tap, s, k) <= n + query_probes[k] for (s, k), n in exact.items()))
 
         try:
             wait_until(all_counted, 30, "every rejection counted in the status messages")
         except AssertionError:
             missing = {f"{s} {k}": (rejected(tap, s, k), n) for (s, k), n in [*expected.items(), *exact.items()]
-                       if rejected(tap, s, k) < n}
-            rec = tap.last("emu/status/recorder/recorder")
-            raise AssertionError(f"not counted (got, expected): {missing}; recorder status {rec}") from None
+                       if rejected(tap, s, k) < n or (k in query_probes and rejected(tap, s, k) > n + query_probes[k])}
+            raise AssertionError(f"not counted (got, expected): {missing}") from None
         t_done = time.time_ns()
         # a last look: fresh states of both robots after the fuzz
         for r in ("robot_1", "robot_2"):
