@@ -415,3 +415,22 @@ def test_live_load_of_a_device_is_refused_and_counted(tmp_path: Path) -> None:
         if tap is not None:
             tap.close()
         assert ods.stop() in (0, -15), ods.text()[-2000:]
+
+
+def test_recorder_counts_samples_that_are_not_their_keys_type(tmp_path: Path) -> None:
+    """Truth: the key registry's types — the recorder keeps every sample as received (evidence) but counts those
+    that do not decode as their key's message type, per key with the reason; oversized ones are not queued."""
+    w = RecordingWriter(tmp_path / "m.mcap", frame_transforms=False)
+    node = RecorderNode(w, include=["emu/**"], exclude=[])
+    node.rejections = Rejections()
+    t0 = 1_700_000_000 * 10**9
+    node.on_sample("emu/estop", codec.encode(m.EStop(timestamp=m.Time(1, 0), engaged=True)), t0)
+    node.on_sample("emu/estop", b'{"engaged": true}', t0 + 1)
+    node.on_sample("emu/sat/sat1/state", NESTED_1000, t0 + 2)
+    node.on_sample("emu/unknown/key", b"anything", t0 + 3)  # no type in the registry: recorded, not judged
+    node.on_sample("emu/estop", b" " * (codec.MAX_PAYLOAD_BYTES + 1), t0 + 4)
+    node.tick(t0)
+    node.close()
+    assert node.written == 4 and node.malformed == 2 and node.oversized == 1
+    assert node.rejections.by_key == {"emu/estop": 2, "emu/sat/sat1/state": 1}
+    assert "recorded as received" in str(node.rejections.details()["rejected_last_reason"])
