@@ -31,9 +31,8 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
-import msgspec
 import numpy as np
 import viser
 import zenoh
@@ -50,6 +49,7 @@ from services.interfaces.messages import (
     Gains,
     GainsReply,
     GainsRequest,
+    OdsCommand,
     OdsControlReply,
     OdsControlRequest,
     PlanReply,
@@ -57,6 +57,7 @@ from services.interfaces.messages import (
     RawWrench,
     RobotState,
     SatelliteState,
+    SensorCommand,
     SensorCommandReply,
     SensorCommandRequest,
     ServiceStatus,
@@ -161,7 +162,7 @@ class Sampler:
             while (sample := sub.try_recv()) is not None:
                 try:
                     out.append(codec.decode(sample.payload.to_bytes(), self.typ))
-                except (msgspec.DecodeError, msgspec.ValidationError):
+                except Exception:  # any failure of one sample is counted, none reaches the render thread
                     self.rejected += 1
         return out
 
@@ -568,7 +569,8 @@ class Dashboard:
         scenario = str(self.scenario_dd.value) if command == "load" else ""
         if command == "load":
             return self.load_scenario(scenario)
-        req = OdsControlRequest(command=command, scenario=scenario, reason="dashboard")
+        # the buttons name commands of ODS_COMMANDS (the request type checks it again when decoded)
+        req = OdsControlRequest(command=cast(OdsCommand, command), scenario=scenario, reason="dashboard")
         try:
             rep = self.bus.query(self.keys.ods_control, req, OdsControlReply, self.opts.query_timeout_s)[0]
             text = _fmt_reply(rep.ok, f"{command} → {rep.state}" + (f" · {rep.message}" if rep.message else "")
@@ -711,8 +713,8 @@ class Dashboard:
                 text = "not sent: the push direction must be a non-zero vector"
                 self.sensor_reply.value = text  # type: ignore[misc]  # viser: setter apart from its getter
                 return text
-            req = SensorCommandRequest(command=command, direction=d, magnitude_n=float(self.push_mag.value),
-                                       duration_s=float(self.push_dur.value))
+            req = SensorCommandRequest(command=cast(SensorCommand, command), direction=d,  # a button's command
+                                       magnitude_n=float(self.push_mag.value), duration_s=float(self.push_dur.value))
             try:
                 rep = self.bus.query(self.keys.ft_command(sensor), req, SensorCommandReply,
                                      self.opts.query_timeout_s)[0]

@@ -562,10 +562,16 @@ def load_plan(scenario: str | Path, lab: str | Path = "", overrides: Overrides |
     """Read a scenario (name under scenarios/ or path) and its lab (default: the one the scenario names), and
     compile them. ConfigError/FileNotFoundError/KeyError/ValueError say what is wrong."""
     sc_path = resolve_scenario_path(str(scenario))
-    sc = load_scenario(sc_path)
+    return plan_from_scenario(load_scenario(sc_path), sc_path, str(scenario), lab, overrides)
+
+
+def plan_from_scenario(sc: Scenario, sc_path: Path, named: str, lab: str | Path = "",
+                       overrides: Overrides | None = None) -> RunPlan:
+    """Compile a scenario already read from `sc_path` (asked for as `named`) in its lab (default: the one the
+    scenario names). The lab file is read here (the service's own configuration, not a request's)."""
     lab_path = resolve_lab_path(str(lab or sc.lab))
     # a shipped scenario goes by its name wherever it was named from (`up` passes paths to its children)
-    name = sc_path.stem if sc_path.resolve().parent == SCENARIO_DIR.resolve() else str(scenario)
+    name = sc_path.stem if sc_path.resolve().parent == SCENARIO_DIR.resolve() else named
     return compile_plan(sc, load_lab(lab_path), overrides, name=name, scenario_path=sc_path,
                         lab_path=lab_path, lab_name=str(lab))
 

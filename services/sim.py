@@ -25,7 +25,7 @@ from services.controller.node import ControllerNode
 from services.ftsensor.node import FtSensorNode
 from services.ftsensor.service import backend_factory as sensor_backend_factory
 from services.interfaces.keys import Keys
-from services.interfaces.messages import OdsControlReply, OdsControlRequest
+from services.interfaces.messages import OdsCommand, OdsControlReply, OdsControlRequest
 from services.interfaces.tomlconfig import ConfigError
 from services.ods.node import OdsNode
 from services.plan import PHASE_CONTROLLER_S, PHASE_ODS_S, PHASE_SENSOR_S, Overrides, RunPlan, load_plan
@@ -34,6 +34,7 @@ from services.recorder.writer_process import WriterProcess
 from services.runtime.bus import LocalBus
 from services.runtime.clock import SimClock
 from services.runtime.service import Node, StatusPublisher
+from services.scenario_loader import ScenarioLoader
 
 log = logging.getLogger("orbitemu.sim")
 
@@ -77,13 +78,17 @@ class Simulation:
         if self.keep_messages:
             self.bus.taps.append(lambda k, m, t: self.messages.append((k, m, t)))
         plan = self.plan.require_complete()
+        # reloads: the allowed scenarios (shipped ones and the file simulated), in this lab, simulated
+        src = plan.recorder.scenario_path
+        loader = ScenarioLoader(files=[src] if src is not None else [], lab=plan.lab_name, overrides=plan.overrides)
         self.sensors = {
-            sid: FtSensorNode(self.bus, self.keys, sp, sensor_backend_factory(sp)) for sid, sp in plan.sensors.items()
+            sid: FtSensorNode(self.bus, self.keys, sp, sensor_backend_factory(sp), loader=loader)
+            for sid, sp in plan.sensors.items()
         }
-        lab, ov = plan.lab_name, plan.overrides
-        self.ods = OdsNode(self.bus, self.keys, plan.ods, loader=lambda name: load_plan(name, lab, ov))
+        self.ods = OdsNode(self.bus, self.keys, plan.ods, loader=loader)
         self.controllers = {
-            rid: ControllerNode(self.bus, self.keys, cp, backend_factory=lambda model, q0: SimRobot(model, q0))
+            rid: ControllerNode(self.bus, self.keys, cp, backend_factory=lambda model, q0: SimRobot(model, q0),
+                                loader=loader)
             for rid, cp in plan.controllers.items()
         }
         nodes: list[Node] = [*self.sensors.values(), self.ods, *self.controllers.values()]
@@ -99,9 +104,11 @@ class Simulation:
         """Simulated time [s]."""
         return self.clock.now_ns() * 1e-9
 
-    def control(self, command: str, **kw: str) -> OdsControlReply:
-        """Send an ODS control command directly (what the queryable would do)."""
-        return self.ods.control(OdsControlRequest(command=command, **kw))
+    def control(self, command: OdsCommand, **kw: str) -> OdsControlReply:
+        """Send an ODS control command directly (what the queryable would do; in-process it answers at once)."""
+        reply = self.ods.control(OdsControlRequest(command=command, **kw))
+        assert isinstance(reply, OdsControlReply), "in-process the ODS never defers a reply"
+        return reply
 
     def advance(self, until_ns: int) -> None:
         """Tick every node whose slot falls at or before `until_ns`, in time order (ties: registration order)."""

@@ -11,6 +11,7 @@ from services.interfaces.lab import LabSensor
 from services.plan import Overrides, SensorPlan, load_plan
 from services.runtime.service import ServiceConfig, run_node_service
 from services.runtime.zenoh_bus import ZenohBus
+from services.scenario_loader import ScenarioLoader
 
 
 def can_backend(cal: LabSensor, emulate: bool, physics: SimBackend) -> CanBackend:
@@ -67,9 +68,12 @@ def _make(bus: ZenohBus, cfg: ServiceConfig, args: argparse.Namespace) -> FtSens
     if not cfg.id:
         raise ValueError("no sensor: pass --id SENSOR_ID or set `id` in the config file")
     ov = overrides_from_args(cfg.id, args.backend, args.can_emulator)
-    plan = load_plan(cfg.scenario, cfg.lab, Overrides(sensor_backend=ov.sensor_backend, seed=args.seed))
+    overrides = Overrides(sensor_backend=ov.sensor_backend, seed=args.seed)
+    plan = load_plan(cfg.scenario, cfg.lab, overrides)
     sensor = plan.sensor(cfg.id)
-    return FtSensorNode(bus, Keys(cfg.key_prefix), sensor, backend_factory(sensor))
+    # reloads: only the allowed folders (config `[options] scenario_dirs`) and this file, off the loop
+    loader = ScenarioLoader.for_service(cfg.scenario, cfg.options, cfg.lab, overrides)
+    return FtSensorNode(bus, Keys(cfg.key_prefix), sensor, backend_factory(sensor), loader=loader)
 
 
 def _extra(p: argparse.ArgumentParser) -> None:

@@ -9,6 +9,7 @@ from services.ods.node import OdsNode
 from services.plan import SENSOR_BACKENDS, Overrides, load_plan
 from services.runtime.service import ServiceConfig, run_node_service
 from services.runtime.zenoh_bus import ZenohBus
+from services.scenario_loader import ScenarioLoader
 
 
 def sensor_backend_arg(text: str) -> tuple[str, str]:
@@ -25,7 +26,9 @@ def _make(bus: ZenohBus, cfg: ServiceConfig, args: argparse.Namespace) -> OdsNod
     # the sensors' backends decide who applies the scripted pushes: the ODS must run the sensors' plan
     overrides = Overrides(sensor_backend=dict(args.sensor_backend or ()))
     plan = load_plan(cfg.scenario, cfg.lab, overrides)
-    node = OdsNode(bus, Keys(cfg.key_prefix), plan.ods, loader=lambda name: load_plan(name, cfg.lab, overrides))
+    # loads and reloads: only the allowed folders (config `[options] scenario_dirs`) and this file, off the loop
+    loader = ScenarioLoader.for_service(cfg.scenario, cfg.options, cfg.lab, overrides)
+    node = OdsNode(bus, Keys(cfg.key_prefix), plan.ods, loader=loader)
     node.autostart = bool(args.start)
     return node
 
