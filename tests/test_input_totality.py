@@ -434,3 +434,62 @@ def test_recorder_counts_samples_that_are_not_their_keys_type(tmp_path: Path) ->
     assert node.written == 4 and node.malformed == 2 and node.oversized == 1
     assert node.rejections.by_key == {"emu/estop": 2, "emu/sat/sat1/state": 1}
     assert "recorded as received" in str(node.rejections.details()["rejected_last_reason"])
+
+
+def test_reloads_take_the_one_load_path_allowed_files_off_the_loop(tmp_path: Path) -> None:
+    """Truth: the allow-list spec and the thread that runs the switch — a reload (`emu/plan/...`) of a device or
+    a file outside the allowed folders is refused and counted without being read; an allowed one is read on the
+    loader's thread (live: deferred reply) and switched to only when the loop polls, on the loop's thread."""
+    from services.reload import PlanServer, serve_plan
+    from services.scenario_loader import ScenarioLoader
+
+    outside = tmp_path / "elsewhere.toml"
+    outside.write_text((Path(__file__).resolve().parents[1] / "scenarios" / "collision.toml").read_text())
+    bus = LocalBus(SimClock(0))
+    keys = Keys()
+    plan = load_plan("collision")
+    ods = OdsNode(bus, keys, plan.ods, loader=ScenarioLoader(lab=plan.lab_name))
+    key = keys.plan("ods", "ods")
+    for name in ("/dev/zero", str(outside)):
+        for op in ("check", "load"):
+            rep = bus.query(key, m.PlanRequest(op=op, scenario=name))
+            assert isinstance(rep, m.PlanReply) and not rep.ok and "outside the allowed folders" in rep.message
+    assert bus.rejections.by_key == {key: 4}
+    ctl = ods.control(m.OdsControlRequest(command="load", scenario="/dev/zero"))
+    assert isinstance(ctl, m.OdsControlReply) and not ctl.ok and "outside the allowed folders" in ctl.message
+    assert bus.rejections.by_key[keys.ods_control] == 1
+
+    # live: the bus defers replies; the read runs on the loader's thread, the switch on the polling thread
+    class DeferringBus(LocalBus):
+        deferred_replies = True
+
+    dbus = DeferringBus(SimClock(0))
+    threads: list[str] = []
+
+    class Node:
+        service, ident = "ods", "ods"
+
+        def plan_version(self) -> object:
+            return plan.scenario
+
+        def check_reload(self, _plan: object) -> str:
+            return ""
+
+        def apply_reload(self, _plan: object) -> str:
+            threads.append(threading.current_thread().name)
+            return ""
+
+    loader = ScenarioLoader(lab=plan.lab_name)
+    server = PlanServer(dbus, loader)
+    serve_plan(dbus, keys, Node(), server)  # type: ignore[arg-type]  # a minimal Reloadable
+    handler = dbus._handlers[key][1]
+    fut = handler(m.PlanRequest(op="load", scenario="collision"))
+    assert not isinstance(fut, m.PlanReply)  # deferred
+    busy = handler(m.PlanRequest(op="check", scenario="collision"))
+    assert isinstance(busy, m.PlanReply) and not busy.ok and "in progress" in busy.message
+    wait_until(lambda: server._pending is not None and server._pending[2].done(), 10, "the read off the loop")
+    assert not threads  # read, not switched: only the loop switches
+    server.poll()
+    rep = fut.result(timeout=1)
+    assert rep.ok and threads == [threading.current_thread().name]
+    server.close()
