@@ -8,8 +8,8 @@ new scenario does not use stays up, holding (a controller) or silent (a sensor),
 with "not used".
 
 `load_everywhere` is what the dashboard's Load (and `orbitemu ctl load`) do: `check` on every live service, and
-only if every one agrees, `load` on each (the ODS first) — so a refusal leaves every service on the scenario it
-had.
+only if every one agrees, `load` on each (the ODS last: `LOAD_ORDER`) — so a refusal leaves every service on the
+scenario it had.
 """
 
 from __future__ import annotations
@@ -30,6 +30,11 @@ log = logging.getLogger("orbitemu.reload")
 
 #: The services that hold a run plan (answer `emu/plan/...`), in the order `load` goes to them.
 PLAN_SERVICES = ("ods", "controller", "ftsensor")
+#: The order of the `load` phase: the ODS last. A node reads and compiles the new plan off its loop while the loop
+#: runs on, so the controllers must have switched before the ODS publishes the new scenario's states: with the
+#: ODS first, a controller still on the old plan tracked the new states during its own read and then refused its
+#: load as "moving" (half the services switched).
+LOAD_ORDER = ("controller", "ftsensor", "ods")
 
 
 class Reloadable(Protocol):
@@ -206,7 +211,7 @@ def load_everywhere(bus: _QueryBus, keys: Keys, peers: Iterable[tuple[str, str]]
     if problems:
         return LoadResult(False, (), "refused, nothing loaded: " + "; ".join(problems))
     replies, failed = [], []
-    for service, ident in targets:
+    for service, ident in sorted(targets, key=lambda p: (LOAD_ORDER.index(p[0]), p[1])):
         r = ask("load", service, ident)
         if isinstance(r, str) or not r.ok:
             failed.append(r if isinstance(r, str) else f"{service}/{ident}: {r.message}")
