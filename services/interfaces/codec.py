@@ -100,12 +100,20 @@ def json_schema(typ: type[msgspec.Struct]) -> dict[str, Any]:
     return _rewrite_self_refs(root, root_name)
 
 
+_BOUNDS = ("minimum", "maximum", "exclusiveMinimum", "exclusiveMaximum")
+
+
 def _rewrite_self_refs(node: Any, root_name: str) -> Any:
     if isinstance(node, dict):
-        return {
+        out = {
             k: ("#" if (k == "$ref" and v == f"#/$defs/{root_name}") else _rewrite_self_refs(v, root_name))
             for k, v in node.items()
         }
+        if out.get("type") == "number":  # one spelling of a float bound in every process: typing caches
+            # `Annotated[float, Meta(ge=0.0)]` as an equal `Meta(ge=0)` seen earlier, so 0 or 0.0 came out
+            # depending on import order (the recorder's child process wrote other schema bytes)
+            out.update({k: float(out[k]) for k in _BOUNDS if k in out})
+        return out
     if isinstance(node, list):
         return [_rewrite_self_refs(v, root_name) for v in node]
     return node
