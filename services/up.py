@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import IO
 
 from services.interfaces.keys import Keys
-from services.interfaces.messages import OdsControlReply, OdsControlRequest, ServiceStatus, Time
+from services.interfaces.messages import OdsCommand, OdsControlReply, OdsControlRequest, ServiceStatus, Time
 from services.interfaces.tomlconfig import ConfigError
 from services.plan import Overrides, RunPlan, load_plan
 from services.runtime.service import setup_logging
@@ -207,7 +207,7 @@ class Supervisor:
         log.info("started", extra={"child": child.name, "pid": child.proc.pid})
 
     # ---- control ------------------------------------------------------------------------------------------
-    def ods(self, command: str, reason: str = "", timeout_s: float = 2.0) -> OdsControlReply | None:
+    def ods(self, command: OdsCommand, reason: str = "", timeout_s: float = 2.0) -> OdsControlReply | None:
         """Send an ODS command; None if nobody answered."""
         try:
             return self.bus.query(self.keys.ods_control, OdsControlRequest(command=command, reason=reason),
@@ -246,8 +246,12 @@ class Supervisor:
         log.error("service exited", extra={"child": c.name, "code": c.exit_code, "last_output": tail[-600:]})
         if c.service != "ods":
             reply = self.ods("pause", reason=f"supervisor: {c.name} exited with code {c.exit_code}", timeout_s=1.0)
-            if reply is not None:
+            if reply is not None and reply.ok and reply.state == "paused":
                 log.warning("scenario paused", extra={"state": reply.state, "reason": reply.pause_reason})
+            elif reply is not None:  # not running (loaded, stopped) or refused: say so, never "paused"
+                log.warning("scenario not paused", extra={"state": reply.state, "reply": reply.message})
+            else:
+                log.error("scenario not paused: the ODS did not answer")
         else:
             log.warning("the ODS is gone: the controllers hold on the stale target; restart the scenario")
         self._publish_status(f"{c.name} exited ({c.exit_code})")

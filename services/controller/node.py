@@ -33,10 +33,11 @@ from services.interfaces.messages import (
     Time,
     Vector3,
 )
-from services.plan import ControllerPlan, RunPlan, ScenarioVersion, load_plan
-from services.reload import serve_plan
+from services.plan import ControllerPlan, RunPlan, ScenarioVersion
+from services.reload import PlanLoader, PlanServer, serve_plan
 from services.runtime.bus import Bus, Latest
 from services.runtime.service import Node, arrived_this_period
+from services.scenario_loader import ScenarioLoader
 
 log = logging.getLogger("orbitemu.controller")
 
@@ -46,6 +47,14 @@ TARGET_EVERY = 5
 HOLD_RUN_STATES = ("paused", "stopped")
 #: A robot whose joints turn faster than this is moving: it does not switch scenario [rad/s].
 MOVING_RAD_S = 1e-3
+#: How far a satellite state's stamp may lie after its receipt [s]: the two lab machines' clocks agree to well
+#: under a millisecond when synchronised (docs/fault_tolerance.md); more is a wrong clock or a forged stamp.
+STAMP_AHEAD_TOLERANCE_S = 0.05
+#: How far before its receipt a stamp may lie and still be a plausible clock [s] (older but plausible states
+#: are accepted and held as stale by the core; this bound only flags absurd clocks).
+STAMP_BEHIND_TOLERANCE_S = 10.0
+#: The liveliness identity of the only publisher of satellite states.
+ODS_PEER = ("ods", "ods")
 
 
 def solver_for(plan: ControllerPlan, model: Ur10eModel) -> IKSolver:
@@ -101,10 +110,10 @@ class ControllerNode(Node):
         keys: Keys,
         plan: ControllerPlan,
         backend_factory: Callable[[Ur10eModel, np.ndarray], RobotBackend],
-        loader: Callable[[str], RunPlan] | None = None,
+        loader: PlanLoader | None = None,
     ) -> None:
-        """`backend_factory(model, q0)`: the robot; `loader(name)`: another scenario's run plan, for a reload
-        (`services.reload`; default: that scenario in its own lab)."""
+        """`backend_factory(model, q0)`: the robot; `loader`: where a reload reads another scenario's run plan
+        (`services.reload`; default: the shipped scenarios, in their own lab)."""
         self.bus, self.keys = bus, keys
         robot_id = plan.robot_id
         self.ident = robot_id
@@ -124,8 +133,11 @@ class ControllerNode(Node):
         self._estop = bus.latest(keys.estop, EStop)
         self._pub_state = bus.publisher(keys.robot_state(robot_id))
         self._pub_target = bus.publisher(keys.robot_target(robot_id))
-        bus.queryable(keys.robot_gains(robot_id), GainsRequest, self.gains_query)
-        serve_plan(bus, keys, self, loader or (lambda name: load_plan(name)))
+        bus.queryable(keys.robot_gains(robot_id), GainsRequest, self.gains_query,
+                      reject=lambda reason: GainsReply(ok=False, gains=gains_msg(self.solver.gains), message=reason))
+        #: The one load path of a reload: allowed files, read off the loop (`services.reload`).
+        self.plans = PlanServer(bus, loader or ScenarioLoader())
+        serve_plan(bus, keys, self, self.plans)
         self.cycle = 0
         self.overruns = 0
         self._last_ns: int | None = None
@@ -163,6 +175,7 @@ class ControllerNode(Node):
         if latest is None:
             latest = self._sat_states[self.sat_id] = self.bus.latest(self.keys.sat_state(self.sat_id),
                                                                      SatelliteState)
+            latest.validate = self._plausible  # every state checked at its receipt
         if old is not None and old is not latest:
             latest.notify = old.notify  # the live loop's wake-up follows the satellite
         self._sat_state = latest
@@ -215,15 +228,17 @@ class ControllerNode(Node):
         return GainsReply(ok=True, gains=gains_msg(new))
 
     # ---- the cycle --------------------------------------------------------------------------------------------
-    def _target(self, st: SatelliteState) -> Target:
+    def _target(self, st: SatelliteState, recv_ns: int | None = None) -> Target:
         """The satellite state as a TCP target in the base frame. Its velocity feeds the latency feed-forward
-        only while the scenario clock runs: a loaded or paused satellite does not move."""
+        only while the scenario clock runs: a loaded or paused satellite does not move. The target is valid at
+        its stamp, but never later than its receipt: a stamp from the future cannot make it fresher."""
         R = self._base_R_R
         moving = st.run_state == "running"
         la, aa = st.linear_acceleration, st.angular_acceleration
         use_acc = moving and self.core.params.servo_model is not None and la is not None and aa is not None
+        stamp_ns = st.timestamp.to_ns()
         return Target(
-            stamp_s=st.timestamp.to_s(),
+            stamp_s=st.timestamp.to_s() if recv_ns is None or stamp_ns <= recv_ns else recv_ns * 1e-9,
             base_T_tcp=self.base_T_R * pose_se3(st.pose),
             linear_velocity_base=R.dot(vec(st.twist.linear)) if moving else np.zeros(3),  # = R @ v (same BLAS call)
             angular_velocity_base=R.dot(vec(st.twist.angular)) if moving else np.zeros(3),
@@ -239,8 +254,23 @@ class ControllerNode(Node):
         """The ODS state of this period has arrived."""
         return arrived_this_period(self._sat_state.get(), period_start_ns, self.rate_hz)
 
+    def _plausible(self, st: SatelliteState, recv_ns: int) -> str:
+        """Checked at the receipt of every satellite state (`Latest.validate`): freshness is the receiver's
+        business (receive time), the sender's stamp must be plausible against it, and only a live ODS's states
+        count (a state arriving while the ODS has no liveliness token is refused). "" = accepted, else why not."""
+        alive = self.bus.alive_peers()
+        if alive is not None and ODS_PEER not in alive:
+            return "publisher not alive (no ods liveliness token)"
+        latency_s = (recv_ns - st.timestamp.to_ns()) * 1e-9
+        if latency_s < -STAMP_AHEAD_TOLERANCE_S:
+            return f"stamp {-latency_s:.3g} s after its receipt (allowed {STAMP_AHEAD_TOLERANCE_S} s)"
+        if latency_s > STAMP_BEHIND_TOLERANCE_S:
+            return f"stamp {latency_s:.3g} s before its receipt (allowed {STAMP_BEHIND_TOLERANCE_S} s)"
+        return ""
+
     def tick(self, now_ns: int) -> None:
         """Read the robot, solve, command, publish."""
+        self.plans.poll()  # a reload read off the loop switches here
         now_s = now_ns * 1e-9
         period = self.cycle_s if self._last_ns is None else min(max((now_ns - self._last_ns) * 1e-9, 0.0),
                                                                  5 * self.cycle_s)
@@ -256,13 +286,14 @@ class ControllerNode(Node):
                 log.info("e-stop released", extra={"source": es.msg.source})
             self._estop_engaged = es.msg.engaged
         meas = self.backend.read()
+        # only states that passed `_plausible` at their receipt
         rec = self._sat_state.get() if not self.unassigned else None
         target = None
         hold = ""
         if rec is not None:
             st = rec.msg
-            target = self._target(st)
-            fresh = now_s - st.timestamp.to_s() <= self.plan.control.stale_timeout_s
+            target = self._target(st, rec.recv_ns)
+            fresh = (now_ns - rec.recv_ns) * 1e-9 <= self.plan.control.stale_timeout_s
             if st.run_state in HOLD_RUN_STATES and fresh:  # a stale state says nothing: the core reports stale
                 hold = "paused"
             ws = st.wrench_stamp.to_ns() if st.wrench_stamp is not None else -1
@@ -351,8 +382,9 @@ class ControllerNode(Node):
         return self._mode, self._reason, details
 
     def close(self) -> None:
-        """Hold the robot and release the backend."""
+        """Hold the robot and release the backend (and the scenario loader's thread)."""
         try:
             self.backend.hold()
         finally:
             self.backend.close()
+            self.plans.close()

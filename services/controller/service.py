@@ -15,6 +15,7 @@ from services.interfaces.keys import Keys
 from services.plan import ControllerPlan, Overrides, load_plan
 from services.runtime.service import ServiceConfig, run_node_service
 from services.runtime.zenoh_bus import ZenohBus
+from services.scenario_loader import ScenarioLoader
 
 BackendFactory = Callable[[Ur10eModel, np.ndarray], RobotBackend]
 
@@ -44,7 +45,9 @@ def _make(bus: ZenohBus, cfg: ServiceConfig, args: argparse.Namespace) -> Contro
         raise ValueError("no robot: pass --id ROBOT_ID or set `id` in the config file")
     overrides = Overrides(robot_backend={cfg.id: args.backend} if args.backend else {})
     plan = load_plan(cfg.scenario, cfg.lab, overrides).controller(cfg.id)
-    return ControllerNode(bus, Keys(cfg.key_prefix), plan, backend_factory(plan))
+    # reloads: only the allowed folders (config `[options] scenario_dirs`) and this file, off the loop
+    loader = ScenarioLoader.for_service(cfg.scenario, cfg.options, cfg.lab, overrides)
+    return ControllerNode(bus, Keys(cfg.key_prefix), plan, backend_factory(plan), loader=loader)
 
 
 def _extra(p: argparse.ArgumentParser) -> None:

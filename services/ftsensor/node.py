@@ -57,10 +57,11 @@ from services.interfaces.messages import (
     Vector3,
     Wrench,
 )
-from services.plan import RunPlan, ScenarioVersion, SensorPlan, load_plan
-from services.reload import serve_plan
+from services.plan import RunPlan, ScenarioVersion, SensorPlan
+from services.reload import PlanLoader, PlanServer, serve_plan
 from services.runtime.bus import Bus, Inbox, Latest
 from services.runtime.service import Node
+from services.scenario_loader import ScenarioLoader
 
 if TYPE_CHECKING:  # python-can is imported only where a CAN backend is made
     from services.ftsensor.ati_emulator import AtiNetCanEmulator
@@ -185,18 +186,21 @@ class FtSensorNode(Node):
         keys: Keys,
         plan: SensorPlan,
         backend_factory: Callable[[SimBackend], SimBackend | CanBackend] | None = None,
-        loader: Callable[[str], RunPlan] | None = None,
+        loader: PlanLoader | None = None,
     ) -> None:
         """`backend_factory(sim)`: the backend to read (default: the simulated physics `sim` itself);
-        `loader(name)`: another scenario's run plan, for a reload (`services.reload`)."""
+        `loader`: where a reload reads another scenario's run plan (`services.reload`; default: the shipped
+        scenarios, in their own lab)."""
         sensor_id = plan.sensor_id
         self.bus, self.keys, self.ident = bus, keys, sensor_id
         self._version = plan.scenario
         #: the scenario loaded last does not use this sensor: publish nothing
         self.unassigned = False
         self._configure(plan, backend_factory)
-        bus.queryable(keys.ft_command(sensor_id), SensorCommandRequest, self.command)
-        serve_plan(bus, keys, self, loader or (lambda name: load_plan(name)))
+        bus.queryable(keys.ft_command(sensor_id), SensorCommandRequest, self.command, reject=self._refused)
+        #: The one load path of a reload: allowed files, read off the loop (`services.reload`).
+        self.plans = PlanServer(bus, loader or ScenarioLoader())
+        serve_plan(bus, keys, self, self.plans)
         self._t_scn_prev: float | None = None
         self.fault = ""
         self.faults = 0
@@ -302,6 +306,12 @@ class FtSensorNode(Node):
         return ""
 
     # ---- commands ---------------------------------------------------------------------------------------------
+    def _refused(self, reason: str) -> SensorCommandReply:
+        """The reply to a command the bus could not decode or that breaks the message's bounds."""
+        if "$.command" in reason:
+            reason += f" (allowed: {', '.join(SENSOR_COMMANDS)})"
+        return SensorCommandReply(ok=False, message=reason, faulty=bool(self.fault), fault=self.fault)
+
     def command(self, req: SensorCommandRequest) -> SensorCommandReply:
         """tare / clear_fault / push / status."""
         if req.command not in SENSOR_COMMANDS:
@@ -418,6 +428,7 @@ class FtSensorNode(Node):
 
     def tick(self, now_ns: int) -> None:
         """Read, process, publish raw and contact wrenches (one reading per emulated-contact packet)."""
+        self.plans.poll()  # a reload read off the loop switches here
         if self.unassigned:  # not part of the scenario loaded last: its satellite is not ours
             return
         world, lab_T_sensor, contacts = self._world(now_ns)
@@ -501,8 +512,11 @@ class FtSensorNode(Node):
         }
 
     def close(self) -> None:
-        """Release the backend."""
-        self.backend.close()
+        """Release the backend (and the scenario loader's thread)."""
+        try:
+            self.backend.close()
+        finally:
+            self.plans.close()
 
 
 _ZERO3 = Vector3(0.0, 0.0, 0.0)

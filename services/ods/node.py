@@ -18,7 +18,8 @@ node's `loader` (the same lab and overrides it was started with).
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
+from concurrent.futures import Future
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,13 +37,13 @@ from services.interfaces.messages import (
     Vector3,
     Wrench,
 )
-from services.interfaces.tomlconfig import ConfigError
 from services.ods.engine import OdsEngine
 from services.ods.forces import external_forces
-from services.plan import OdsPlan, RunPlan, ScenarioVersion, load_plan
-from services.reload import serve_plan
+from services.plan import OdsPlan, RunPlan, ScenarioVersion
+from services.reload import PlanLoader, PlanServer, serve_plan
 from services.runtime.bus import Bus, Inbox, Publisher
 from services.runtime.service import Node, arrived_this_period
+from services.scenario_loader import ScenarioLoader
 
 log = logging.getLogger("orbitemu.ods")
 
@@ -73,12 +74,12 @@ class OdsNode(Node):
     service = "ods"
     ident = "ods"
 
-    def __init__(self, bus: Bus, keys: Keys, plan: OdsPlan,
-                 loader: Callable[[str], RunPlan] | None = None) -> None:
-        """`plan`: what to run; `loader(name)`: the run plan of another scenario for `load` (default: that
-        scenario in its own lab, run as the files say)."""
+    def __init__(self, bus: Bus, keys: Keys, plan: OdsPlan, loader: PlanLoader | None = None) -> None:
+        """`plan`: what to run; `loader`: where `load` and a reload read another scenario's run plan (default:
+        the shipped scenarios, in their own lab, run as the files say)."""
         self.bus, self.keys = bus, keys
-        self.loader: Callable[[str], RunPlan] = loader or (lambda name: load_plan(name))
+        #: The one load path (control "load" and `emu/plan/ods/ods`): allowed files, read off the loop.
+        self.plans = PlanServer(bus, loader or ScenarioLoader())
         self._inboxes: dict[str, Inbox[ContactWrench]] = {}
         self._all_inboxes: dict[str, Inbox[ContactWrench]] = {}
         self._pubs: dict[str, Publisher] = {}
@@ -86,8 +87,8 @@ class OdsNode(Node):
         #: Start by itself once every peer is alive (`orbitemu ods --start`).
         self.autostart = False
         self._load(plan)
-        bus.queryable(keys.ods_control, OdsControlRequest, self.control)
-        serve_plan(bus, keys, self, self.loader)
+        bus.queryable(keys.ods_control, OdsControlRequest, self.control, reject=self._refused)
+        serve_plan(bus, keys, self, self.plans)
 
     # ---- the run plan (services.reload) ----------------------------------------------------------------------
     def plan_version(self) -> ScenarioVersion:
@@ -168,8 +169,15 @@ class OdsNode(Node):
             scenario_time_s=self.engine.time_s, pause_reason=self.pause_reason,
         )
 
-    def control(self, req: OdsControlRequest) -> OdsControlReply:
-        """load / start / pause / resume / reset / stop / status; replies with the state after the command."""
+    def _refused(self, reason: str) -> OdsControlReply:
+        """The reply to a control request the bus could not decode or that breaks the message's bounds."""
+        if "$.command" in reason:
+            reason += f" (allowed: {', '.join(ODS_COMMANDS)})"
+        return self._reply(False, reason)
+
+    def control(self, req: OdsControlRequest) -> OdsControlReply | Future[OdsControlReply]:
+        """load / start / pause / resume / reset / stop / status; replies with the state after the command (live,
+        a load replies later: see `_request_load`)."""
         cmd = req.command
         if cmd not in ODS_COMMANDS:
             return self._reply(False, f"unknown command {cmd!r} (allowed: {', '.join(ODS_COMMANDS)})")
@@ -177,14 +185,7 @@ class OdsNode(Node):
         if cmd == "status":
             return self._reply(True)
         if cmd == "load":
-            if self.run_state == "running":
-                return self._reply(False, "pause or stop before loading another scenario")
-            try:
-                plan = self.loader(req.scenario or self.scenario_name).ods
-            except (ConfigError, ValueError, FileNotFoundError, KeyError) as err:
-                return self._reply(False, str(err).strip('"'))
-            self._load(plan)
-            return self._reply(True, f"loaded {self.scenario_name}")
+            return self._request_load(req.scenario or self.scenario_name)
         if cmd in ("start", "resume"):
             if self.run_state == "running":
                 return self._reply(True, "already running")
@@ -214,6 +215,26 @@ class OdsNode(Node):
         log.info("scenario stopped", extra={"scenario_time_s": self.engine.time_s})
         return self._reply(True)
 
+    def _request_load(self, name: str) -> OdsControlReply | Future[OdsControlReply]:
+        """Load a scenario from the allowed folders (`PlanServer`: live, read off the loop and answered once the
+        loop has switched to it; in-process, right away)."""
+        if self.run_state == "running":
+            return self._reply(False, "pause or stop before loading another scenario")
+
+        def finish(plan: RunPlan | None, why: str) -> OdsControlReply:
+            if plan is None:
+                return self._reply(False, why)
+            if self.run_state == "running":  # started while the file was read
+                return self._reply(False, "pause or stop before loading another scenario")
+            self._load(plan.ods)
+            return self._reply(True, f"loaded {self.scenario_name}")
+
+        return self.plans.request(self.keys.ods_control, name, finish)
+
+    def close(self) -> None:
+        """Stop the scenario loader's thread."""
+        self.plans.close()
+
     def _pause(self, reason: str) -> None:
         self.run_state, self.pause_reason = "paused", reason
         log.warning("scenario paused", extra={"reason": reason, "scenario_time_s": round(self.engine.time_s, 4)})
@@ -241,6 +262,7 @@ class OdsNode(Node):
     def tick(self, now_ns: int) -> None:
         """Take wrenches, integrate up to `now`, publish states."""
         now_s = now_ns * 1e-9
+        self.plans.poll()  # a load read off the loop switches here
         if self.autostart and self.run_state == "loaded" and not self.missing_peers():
             self.autostart = False
             self.control(OdsControlRequest(command="start"))
