@@ -315,6 +315,7 @@ class Dashboard:
         # per-key Rust-side rings drained by the render thread (`Sampler`, declared per scenario).
         self.status_in = bus.inbox(keys.status("*", "*"), ServiceStatus, maxlen=256)
         self.estop_latest = bus.latest(keys.estop, EStop)
+        self.ods_pause_reason = ""  # the ODS's pause reason, from its status (the freeze line)
         self.samplers: dict[str, Sampler] = {}
         self._alive_events: deque[tuple[str, str, bool, float]] = deque(maxlen=1024)
         bus.on_alive_change(lambda s, i, up: self._alive_events.append((s, i, up, _now_s())))
@@ -399,6 +400,7 @@ class Dashboard:
                                            hint="Latched e-stop: every controller holds until released")
         self.release_button = gui.add_button("Release e-stop", color="gray")
         self.estop_md = gui.add_markdown("E-stop: **released**")
+        self.freeze_md = gui.add_markdown("")
 
         # The e-stop runs on viser's event loop (async callbacks), not on the GUI thread pool: slow gain or ODS
         # queries occupying the pool can never delay it.
@@ -740,6 +742,8 @@ class Dashboard:
                 self.workers.submit(self._quiet, self._ods_status)
         for r in self.status_in.drain():
             self.health.on_status(r.msg, now)
+            if r.msg.service == "ods":
+                self.ods_pause_reason = r.msg.message
         for m in self.samplers["sat"].drain():
             self.health.on_sat_state(now)
             if m.sat_id in self.plots:
@@ -758,6 +762,18 @@ class Dashboard:
             if m.sat_id in self.plots:
                 self.plots[m.sat_id].on_wrench(m)
                 self.wrench_latest[m.sat_id] = (m, now)
+
+    def _show_freeze(self) -> None:
+        """The freeze line under the e-stop buttons: latched / released, awaiting resume / re-converging."""
+        latest = self.estop_latest.get()
+        engaged = self.estop.latched or (latest is not None and latest.msg.engaged)
+        with self.lock:
+            sats = list(self.sat_latest.values())
+            robots = list(self.robot_latest.values())
+        run_state = sats[0].run_state if sats else ""
+        text = mp.freeze_summary(engaged, run_state, self.ods_pause_reason, robots)
+        if text != self.freeze_md.content:
+            self.freeze_md.content = text
 
     def _quiet(self, fn: Callable[..., object], *args: object) -> None:
         try:
@@ -872,6 +888,7 @@ class Dashboard:
                     else f"E-stop: **released** ({e.source or '?'})")
             if text != self.estop_md.content:
                 self.estop_md.content = text
+        self._show_freeze()
         self.status_pub.put(ServiceStatus(
             timestamp=Time.from_ns(time.time_ns()), service=SERVICE, id=IDENT, state="running",
             message=f"{clients} browser(s)", loop_hz=round(self.render_hz, 1), cycles=self.frames,

@@ -744,9 +744,26 @@ class HealthTracker:
         return " · ".join(parts) if parts else "alive (no status yet)"
 
 
+def freeze_summary(estop_engaged: bool | None, run_state: str, pause_reason: str,
+                   robots: Sequence[RobotState]) -> str:
+    """The e-stop freeze as the operator must see it (docs/dashboard.md): latched, released and awaiting the resume,
+    or re-converging (with how many robots are there); "" when nothing is frozen."""
+    if estop_engaged:
+        return "Freeze: **e-stop latched** — the robots hold and the scenario stands still"
+    if run_state == "resuming":
+        there = sum(1 for r in robots if r.mode == "converging" and r.hold_reason == "converged")
+        return (f"Freeze: **re-converging** — the robots move slowly onto the paused satellites ({there}/{len(robots)}"
+                " there); the scenario runs on when all are")
+    if run_state == "paused" and pause_reason.startswith("e-stop released"):
+        return "Freeze: **released — awaiting resume** — the robots hold; Resume (Run tab) re-converges them slowly"
+    if run_state == "paused" and pause_reason == "e-stop":
+        return "Freeze: **e-stop** — the scenario stands still until an operator resumes it"
+    return ""
+
+
 def controller_summary(msg: RobotState) -> str:
-    """`tracking` / `holding: <reason>` with error, overruns and latency of a robot state."""
-    mode = msg.mode if msg.mode != "holding" else f"holding: {msg.hold_reason or '?'}"
+    """`tracking` / `holding: <reason>` / `converging: <state>` with error, overruns and latency of a robot state."""
+    mode = msg.mode if msg.mode == "tracking" else f"{msg.mode}: {msg.hold_reason or '?'}"
     return (
         f"{mode} · err {msg.position_error_m * 1e3:.1f} mm / {msg.rotation_error_rad * 1e3:.1f} mrad"
         f" · overruns {msg.overruns} · latency {msg.latency_s * 1e3:.1f} ms"

@@ -24,13 +24,13 @@ from services.controller.node import ControllerNode
 from services.ftsensor.node import FtSensorNode
 from services.interfaces.keys import Keys
 from services.interfaces.lab import Lab, load_lab, resolve_lab_path
-from services.interfaces.messages import OdsControlRequest
+from services.interfaces.messages import EStop, OdsControlRequest, Time
 from services.interfaces.scenario import Scenario, load_scenario, resolve_scenario_path
 from services.interfaces.tomlconfig import ConfigError
 from services.ods.node import OdsNode
 from services.recorder.writer import RecordingWriter
 from services.recorder.writer_process import WriterProcess
-from services.runtime.bus import LocalBus
+from services.runtime.bus import LocalBus, Publisher
 from services.runtime.clock import SimClock
 from services.runtime.service import Node, StatusPublisher
 
@@ -96,6 +96,7 @@ class Simulation:
             phase = round((n.phase_s or 0.0) * 1e9) % period
             self._slots.append(_Slot(n, period, phase, StatusPublisher(self.bus, self.keys, n, None)))
         self.started_at_ns: int | None = None
+        self._estop_pub: Publisher | None = None
 
     @property
     def now_s(self) -> float:
@@ -120,6 +121,25 @@ class Simulation:
                     s.status.maybe_publish()
                     s.next_ns += s.period_ns
         self.clock.advance_to(until_ns)
+
+    def advance_to_scenario_time(self, t_s: float, limit_s: float = 120.0) -> None:
+        """Tick on until the ODS's scenario time reaches `t_s` [s] (ends right after that ODS tick): the way to act
+        at a scenario instant, e.g. an e-stop in the middle of a contact. Raises RuntimeError if the scenario time
+        does not get there within `limit_s` of simulated time (paused, stopped)."""
+        end = self.clock.now_ns() + round(limit_s * 1e9)
+        ods_slot = next(s for s in self._slots if s.node is self.ods)
+        while self.ods.engine.time_s < t_s - 1e-12:
+            if ods_slot.next_ns > end:
+                raise RuntimeError(f"scenario time {self.ods.engine.time_s:.3f} s did not reach {t_s} s "
+                                   f"(run state {self.ods.run_state})")
+            self.advance(ods_slot.next_ns)
+
+    def estop(self, engaged: bool, reason: str = "") -> None:
+        """Publish an e-stop (engaged) or its release on the bus now, as the dashboard or `orbitemu ctl` would."""
+        if self._estop_pub is None:
+            self._estop_pub = self.bus.publisher(self.keys.estop)
+        self._estop_pub.put(EStop(timestamp=Time.from_ns(self.clock.now_ns()), engaged=engaged, source="simulate",
+                                  reason=reason))
 
     def run(self, duration_s: float, warmup_s: float = WARMUP_S,
             progress: Callable[[float, float], None] | None = None) -> None:

@@ -19,13 +19,14 @@ from typing import Literal
 import numpy as np
 import pinocchio as pin
 
+from services.controller.reconverge import Reconvergence
 from services.controller.ur10e import Ur10eModel
 from services.core.finite import all_finite
 from services.core.ik import IKGains, IKSolver
 from services.core.ik_baselines import BaselineParams, BaselineSolver
 from services.core.vfdm import VfdmParams, VfdmSolver
 
-Mode = Literal["tracking", "holding"]
+Mode = Literal["tracking", "holding", "converging"]
 #: A TCP pose as plain floats: (row-major rotation 9-tuple, translation 3-tuple), see services.core.frames.
 PoseFloats = tuple[tuple[float, ...], tuple[float, ...]]
 HOLD_REASONS = (
@@ -37,6 +38,8 @@ HOLD_REASONS = (
     "estop",
     "solver_fault",
     "protective_stop",
+    "reconverging",
+    "converged",
 )
 
 
@@ -70,6 +73,10 @@ class ControllerParams:
             (lookahead 0.1 s + 1/gain) plus ≈ 2 cycles of solver/transport delay.
         max_extrapolation_s: cap on the total extrapolation (age + feed-forward) [s].
         hold_deceleration_scale: fraction of the joint acceleration limits used when stopping [-].
+        reconverge_speed_mps, reconverge_rate_radps: bounds of the re-convergence reference (resume after a pause
+            or an e-stop: `services.controller.reconverge`) [m/s], [rad/s].
+        reconverge_tolerance_m, reconverge_tolerance_rad: "converged" within these of the goal [m], [rad].
+        reconverge_accel_time_s: the reference reaches its full speed (and brakes) within this time [s].
     """
 
     cycle_s: float = 0.002
@@ -79,6 +86,11 @@ class ControllerParams:
     feedforward_s: float = 0.1073
     max_extrapolation_s: float = 0.3
     hold_deceleration_scale: float = 1.0
+    reconverge_speed_mps: float = 0.02
+    reconverge_rate_radps: float = 0.2
+    reconverge_tolerance_m: float = 0.001
+    reconverge_tolerance_rad: float = 0.01
+    reconverge_accel_time_s: float = 0.25
 
 
 @dataclass(frozen=True)
@@ -141,6 +153,7 @@ class ControllerCore:
         self._dq_cmd: np.ndarray | None = None
         self._tracking = False
         self._last_reason = "no_target"  # why the last hold happened (reported while a stop completes)
+        self._reconvergence: Reconvergence | None = None
         self._ws_min_f = tuple(self._ws_min.tolist())
         self._ws_max_f = tuple(self._ws_max.tolist())
         # The VFDM's first internal step computes the TCP pose and Jacobian at the measured joints: reuse them for
@@ -211,11 +224,13 @@ class ControllerCore:
         estop: bool,
         protective_stop: bool = False,
         hold: str = "",
+        converge: bool = False,
     ) -> ControlOutput:
         """One control cycle at time ``now_s`` [s] from the measured joints [rad].
 
         ``hold``: a reason to hold from outside the controller (e.g. "paused": the scenario clock is stopped);
-        empty to track.
+        empty to track. ``converge``: the scenario is resuming: move onto the target's pose (not extrapolated) at
+        the bounded re-convergence speed, mode "converging", hold reason "reconverging" then "converged".
         """
         q_meas = np.asarray(q_measured, dtype=float)
         meas_finite = all_finite(q_meas)
@@ -225,6 +240,8 @@ class ControllerCore:
             self._dq_cmd = np.zeros_like(start)
         if estop:
             self._estop_latched = True
+        if not converge:
+            self._reconvergence = None
         if not meas_finite:
             return self._hold("solver_fault", None, "non-finite measured joints")
         if self._estop_latched:
@@ -242,6 +259,8 @@ class ControllerCore:
             return self._hold("stale_target", None, f"target age {age_s:.3f} s > {self.params.stale_timeout_s} s")
         if not _target_finite(target):
             return self._hold("solver_fault", None, "non-finite target")
+        if converge:
+            return self._reconverge(q_meas, target.base_T_tcp)
         horizon = min(age_s + self.params.feedforward_s, self.params.max_extrapolation_s)
         tracked = extrapolate_target(target, horizon)
         p = tracked.translation
@@ -275,6 +294,49 @@ class ControllerCore:
             limited=result.limited,
             estop_latched=False,
             message=result.message,
+        )
+
+    def _reconverge(self, q_meas: np.ndarray, goal: pin.SE3) -> ControlOutput:
+        """One cycle of re-convergence onto `goal`: the solver tracks a bounded-speed reference from the TCP's pose
+        at the start (`Reconvergence`); "converged" once the reference is there and the TCP within tolerance."""
+        p = self.params
+        if _outside_box(goal.translation, self._ws_min_f, self._ws_max_f):
+            return self._hold("workspace_limit", goal, f"target {np.round(goal.translation, 4).tolist()} outside "
+                              "workspace box", q_meas)
+        if not self._tracking:
+            if float(np.max(np.abs(self._dq_cmd))) > 0.0:  # type: ignore[arg-type]
+                return self._hold(self._last_reason, goal, "stopping before re-converging", q_meas)
+            self.solver.reset(self._q_cmd)
+        rc = self._reconvergence
+        if rc is None or not (np.array_equal(rc.goal.translation, goal.translation)
+                              and np.array_equal(rc.goal.rotation, goal.rotation)):
+            start = rc.pose() if rc is not None else self.tcp_pose(q_meas)  # a new goal: on from the reference
+            rc = self._reconvergence = Reconvergence(start, goal, p.reconverge_speed_mps, p.reconverge_rate_radps,
+                                                     p.reconverge_accel_time_s)
+        ref = rc.step(p.cycle_s)
+        result = self.solver.solve(q_meas, ref, p.cycle_s)
+        if not result.finite:
+            return self._hold("solver_fault", ref, result.message, q_meas)
+        if result.joint_limit_clamped:
+            return self._hold("joint_limit", ref, "re-convergence needs a joint beyond its limit", q_meas)
+        self._tracking = True
+        self._last_reason = ""
+        self._q_cmd = result.q_cmd.copy()
+        self._dq_cmd = result.dq_cmd.copy()
+        M = self.tcp_pose(q_meas)
+        err_p = float(np.linalg.norm(goal.translation - M.translation))
+        err_r = float(np.linalg.norm(pin.log3(goal.rotation @ M.rotation.T)))
+        converged = rc.done and err_p <= p.reconverge_tolerance_m and err_r <= p.reconverge_tolerance_rad
+        return ControlOutput(
+            q_cmd=result.q_cmd.copy(),
+            dq_cmd=result.dq_cmd.copy(),
+            mode="converging",
+            hold_reason="converged" if converged else "reconverging",
+            target_tracked=ref,
+            position_error_m=err_p,
+            rotation_error_rad=err_r,
+            limited=result.limited,
+            message=f"re-converging: {err_p * 1e3:.2f} mm, {math.degrees(err_r):.2f} deg from the paused target",
         )
 
     def _hold(

@@ -45,6 +45,14 @@ log = logging.getLogger("orbitemu.controller")
 TARGET_EVERY = 5
 #: Run states of the ODS in which the controller holds instead of tracking.
 HOLD_RUN_STATES = ("paused", "stopped")
+#: Run state of the ODS while a resume waits for the robots: move onto the paused pose at the bounded speed.
+RESUMING_RUN_STATE = "resuming"
+
+
+def reconverge_params(sf: object) -> dict[str, float]:
+    """Scenario `[robot.safety]` re-convergence bounds → `ControllerParams` fields."""
+    return {k: float(getattr(sf, k)) for k in ("reconverge_speed_mps", "reconverge_rate_radps",
+                                                "reconverge_tolerance_m", "reconverge_tolerance_rad")}
 
 
 def ik_gains(g: object) -> IKGains:
@@ -163,6 +171,7 @@ class ControllerNode(Node):
                 cycle_s=self.cycle_s, stale_timeout_s=sf.stale_timeout_s, workspace_min_m=sf.workspace_min_m,
                 workspace_max_m=sf.workspace_max_m,
                 **({"feedforward_s": sf.feedforward_s} if sf.feedforward_s > 0 else {}),
+                **reconverge_params(sf),
             ),
         )
         seed = np.asarray(self.robot_cfg.q_seed_rad or lab.robot_by_id(robot_id).q_seed_rad, float)
@@ -246,17 +255,20 @@ class ControllerNode(Node):
         rec = self._sat_state.get()
         target = None
         hold = ""
+        converge = False
         if rec is not None:
             st = rec.msg
             target = self._target(st)
             fresh = now_s - st.timestamp.to_s() <= self.robot_cfg.safety.stale_timeout_s
             if st.run_state in HOLD_RUN_STATES and fresh:  # a stale state says nothing: the core reports stale
                 hold = "paused"
+            converge = st.run_state == RESUMING_RUN_STATE
             ws = st.wrench_stamp.to_ns() if st.wrench_stamp is not None else -1
             if ws != self._last_wrench_stamp and ws > 0:
                 self._last_wrench_stamp = ws
                 self.latency_s = now_s - ws * 1e-9
-        out = self.core.update(now_s, meas.q, target, self._estop_engaged, meas.protective_stop, hold=hold)
+        out = self.core.update(now_s, meas.q, target, self._estop_engaged, meas.protective_stop, hold=hold,
+                               converge=converge)
         self.last_output = out
         # The robot's servo consumes one set-point per nominal cycle (UR: RTDE at 500 Hz on the robot's clock);
         # a late tick means the servo kept following the previous set-point for the extra time.

@@ -110,10 +110,13 @@ class StateContact:
         States arrive in two streams and one may run ahead of the other, so unmatched ones wait (a few ticks
         at most) for their partner; both sensors of the pair thus step exactly the same sequence.
         """
-        for st in own:
-            self._own[st.scenario_time_s] = st
-        for st in other:
-            self._other[st.scenario_time_s] = st
+        for states, held in ((own, self._own), (other, self._other)):
+            for st in states:
+                prev = held.get(st.scenario_time_s)
+                # the paused state at the same scenario time must not replace the running one not yet paired:
+                # its packet (the force over the next interval) is the one the ODS needs when it resumes
+                if prev is None or st.run_state == "running" or prev.run_state != "running":
+                    held[st.scenario_time_s] = st
         common = sorted(t for t in self._own if t in self._other)
         stepped: list[tuple[np.ndarray, np.ndarray, float, float, bool]] = []
         for t in common:

@@ -64,9 +64,12 @@ log = logging.getLogger("orbitemu.ftsensor")
 #: orientation changes slowly (rad/s at most), so half a second of hold costs < 1 % of its weight in
 #: compensation error, while a momentary hiccup of a peer does not fault the sensor.
 ROBOT_STATE_TIMEOUT_S = 0.5
-#: A state-driven contact is dropped when no new pair of satellite states came for this long [s] (the ODS
-#: paused or died). Shorter would be wrong: while the ODS waits for the *other* satellite's packet, this sensor
-#: gets no new states, and dropping out then would take its satellite out of lockstep.
+#: A state-driven contact is dropped when no new satellite states came for this long [s] (the ODS died or hangs).
+#: Shorter would be wrong: while the ODS waits for the *other* satellite's packet, this sensor gets no new states,
+#: and dropping out then would take its satellite out of lockstep. A paused ODS keeps publishing (paused) states:
+#: the contact stays engaged, its last packet repeated (the ODS de-duplicates it), so that the resume goes on in
+#: lockstep — dropping it took the ODS out of contact mode, and the resumed ODS then integrated ahead of the
+#: packets (the "46 m kick", docs/ods.md).
 CONTACT_HOLD_TIMEOUT_S = 0.5
 
 
@@ -259,6 +262,7 @@ class FtSensorNode(Node):
         self._contact_own: Inbox[SatelliteState] | None = None
         self._contact_other: Inbox[SatelliteState] | None = None
         self._contact_updated_ns = 0
+        self._contact_heard_ns = 0  # the last tick with new states of both satellites (any run state)
         if self.pose_source == "ods":
             other_sat = next((s for s in scenario.satellite if s.id != self.sat.id and s.robot), None)
             if other_sat is not None:
@@ -385,11 +389,13 @@ class FtSensorNode(Node):
             mine = [r.msg for r in self._contact_own.drain()]
             theirs = [r.msg for r in self._contact_other.drain()]
             stepped = sc.offer(mine, theirs, self.lab_T_R)  # type: ignore[arg-type]
+            if mine and theirs:  # the ODS is there (paused or not): an engaged contact is kept for its resume
+                self._contact_heard_ns = now_ns
             if stepped:
                 self._contact_updated_ns = now_ns
                 contacts = [(_floats3(f), _floats3(t), (start, dur) if engaged else None)
                             for f, t, start, dur, engaged in stepped]
-            elif now_ns - self._contact_updated_ns > CONTACT_HOLD_TIMEOUT_S * 1e9:
+            elif now_ns - max(self._contact_updated_ns, self._contact_heard_ns) > CONTACT_HOLD_TIMEOUT_S * 1e9:
                 sc.clear()  # no new state pair for long: never hold a contact force on old information
                 sc.engaged = False
             elif sc.engaged and sc.apply_from_s is not None:  # still felt; the same packet again (the ODS de-dups)

@@ -181,7 +181,9 @@ class RobotState(msgspec.Struct, frozen=True, gc=False):
     """`emu/robot/{robot}/state`: measured joints and the actual TCP (= mockup COM) pose, from a controller.
 
     The TCP is given in the robot base frame and in R, so it compares directly with its satellite's state.
-    `mode` is "tracking" or "holding"; `hold_reason` says why it holds ("" when tracking).
+    `mode` is "tracking", "holding" or "converging" (a resume moving the TCP onto its paused satellite at the
+    bounded re-convergence speed); `hold_reason` says why it holds ("" when tracking; "reconverging" / "converged"
+    while converging).
     """
 
     SCHEMA: ClassVar[str] = "orbitemu.RobotState"

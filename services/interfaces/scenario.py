@@ -142,6 +142,13 @@ class Safety(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     workspace_min_m: Vec3 = (-1.3, -1.3, -0.5)
     workspace_max_m: Vec3 = (1.3, 1.3, 1.5)
     feedforward_s: NonNeg = 0.0
+    #: Resume after a pause or an e-stop: the TCP first re-converges onto the paused satellite's pose along a
+    #: straight line at most this fast [m/s] and turning at most this fast [rad/s] (docs/controller.md).
+    reconverge_speed_mps: Annotated[float, msgspec.Meta(gt=0, le=0.25)] = 0.02
+    reconverge_rate_radps: Annotated[float, msgspec.Meta(gt=0, le=1.0)] = 0.2
+    #: ... and reports "converged" (the scenario then runs) within this distance [m] and angle [rad] of it.
+    reconverge_tolerance_m: Annotated[float, msgspec.Meta(gt=0, le=0.05)] = 0.001
+    reconverge_tolerance_rad: Annotated[float, msgspec.Meta(gt=0, le=0.2)] = 0.01
 
     def __post_init__(self) -> None:
         if any(lo >= hi for lo, hi in zip(self.workspace_min_m, self.workspace_max_m, strict=True)):

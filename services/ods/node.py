@@ -25,8 +25,10 @@ from services.interfaces.keys import Keys
 from services.interfaces.messages import (
     ODS_COMMANDS,
     ContactWrench,
+    EStop,
     OdsControlReply,
     OdsControlRequest,
+    RobotState,
     SatelliteState,
     Time,
     Twist,
@@ -36,7 +38,7 @@ from services.interfaces.messages import (
 from services.interfaces.scenario import Scenario, load_scenario
 from services.ods.engine import OdsEngine, SatelliteSpec
 from services.ods.wrench_input import ContactPackets, Push, PushSchedule, WrenchInput
-from services.runtime.bus import Bus, Inbox
+from services.runtime.bus import Bus, Inbox, Latest
 from services.runtime.service import Node, arrived_this_period
 
 log = logging.getLogger("orbitemu.ods")
@@ -52,6 +54,13 @@ ACTIVE_WRENCH_HOLD_S = 0.2
 PACKET_WAIT_S = 1.5
 #: Largest number of integration steps one tick may do to catch up with the clock (beyond: time slips, counted).
 MAX_CATCHUP_STEPS = 200
+#: A resume waits at most this long [s] for every robot to re-converge onto its paused target (at the controllers'
+#: bounded speed, `[robot.safety] reconverge_speed_mps`: 0.6 m at the default 0.02 m/s), then pauses again.
+RECONVERGE_TIMEOUT_S = 30.0
+#: A robot state older than this [s] says nothing about the robot's re-convergence (the controllers publish at 500 Hz).
+ROBOT_STATE_FRESH_S = 0.1
+#: Hold reasons of a robot that cannot re-converge: the resume is abandoned (paused again, with the reason).
+RECONVERGE_FAILURES = ("estop", "protective_stop", "workspace_limit", "joint_limit", "solver_fault")
 
 
 def satellite_specs(scenario: Scenario) -> list[SatelliteSpec]:
@@ -95,7 +104,9 @@ class OdsNode(Node):
         self.pause_reason = ""
         #: Start by itself once every peer is alive (`orbitemu ods --start`).
         self.autostart = False
+        self._init_freeze()
         self._load(scenario, scenario_name)
+        self._robots()
         bus.queryable(keys.ods_control, OdsControlRequest, self.control)
 
     # ---- scenario -------------------------------------------------------------------------------------------
@@ -177,17 +188,22 @@ class OdsNode(Node):
         if cmd == "status":
             return self._reply(True)
         if cmd == "load":
-            if self.run_state == "running":
+            if self.run_state in ("running", "resuming"):
                 return self._reply(False, "pause or stop before loading another scenario")
             try:
                 sc = load_scenario(req.scenario or self.scenario_name)
             except (ValueError, FileNotFoundError) as err:
                 return self._reply(False, str(err))
             self._load(sc, req.scenario or self.scenario_name)
+            self._robots()
+            self._lockstep_contact = None
             return self._reply(True, f"loaded {self.scenario_name}")
         if cmd in ("start", "resume"):
-            if self.run_state == "running":
-                return self._reply(True, "already running")
+            if self.run_state in ("running", "resuming"):
+                return self._reply(True, f"already {self.run_state}")
+            refused = self._refuse_run(cmd)
+            if refused:
+                return self._reply(False, refused)
             if cmd == "resume" and self.run_state != "paused":
                 return self._reply(False, f"resume needs a paused scenario (state is {self.run_state})")
             missing = self.missing_peers()
@@ -195,13 +211,15 @@ class OdsNode(Node):
                 return self._reply(False, f"cannot {cmd}: not alive: {', '.join(missing)}")
             if self.run_state == "stopped":
                 self._reset()
-            # scenario time continues from where it is: origin so that origin + steps·step = now
-            self._origin_ns = now - self._steps_done * self.step_ns
-            self.run_state, self.pause_reason = "running", ""
-            log.info("scenario %s", "started" if cmd == "start" else "resumed",
-                     extra={"scenario_time_s": self.engine.time_s})
+            if cmd == "resume" and self._begin_reconvergence(now):
+                return self._reply(True, "re-converging the robots onto the paused targets; the scenario runs once "
+                                   "they are there")
+            self._run_from(now, "started" if cmd == "start" else "resumed")
             return self._reply(True)
         if cmd == "pause":
+            if self.run_state == "resuming":
+                self._pause(req.reason or "operator")
+                return self._reply(True)
             if self.run_state != "running":
                 return self._reply(self.run_state == "paused", f"not running (state is {self.run_state})")
             self._pause(req.reason or "operator")
@@ -216,7 +234,102 @@ class OdsNode(Node):
 
     def _pause(self, reason: str) -> None:
         self.run_state, self.pause_reason = "paused", reason
+        self._wait_since_ns = None  # a pause is no late packet: the wait starts again after the resume
         log.warning("scenario paused", extra={"reason": reason, "scenario_time_s": round(self.engine.time_s, 4)})
+
+    # ---- e-stop freeze and the re-converging resume ------------------------------------------------------------
+    def _init_freeze(self) -> None:
+        """Subscriptions of the freeze: the latched e-stop, and the robots' states (their re-convergence)."""
+        #: The e-stop as last seen on the bus. While engaged the scenario stands still (paused at the tick after the
+        #: message) and will not start or resume: the robots hold, so a running scenario would go on without them.
+        self._estop: Latest[EStop] = self.bus.latest(self.keys.estop, EStop)
+        self.estop_engaged = False
+        self._robot_states: dict[str, Latest[RobotState]] = {}
+        self._resume_ns = 0
+        self.reconvergences = 0
+        self._lockstep_contact: bool | None = None  # see `_max_catchup_steps` (per loaded scenario)
+
+    def _follow_estop(self) -> None:
+        """Engaged → pause a running (or resuming) scenario now; released → stay paused until an operator resumes."""
+        es = self._estop.take_new()
+        if es is not None and es.msg.engaged != self.estop_engaged:
+            self.estop_engaged = es.msg.engaged
+            log.log(logging.WARNING if self.estop_engaged else logging.INFO,
+                    "e-stop %s", "engaged" if self.estop_engaged else "released",
+                    extra={"source": es.msg.source, "reason": es.msg.reason,
+                           "scenario_time_s": round(self.engine.time_s, 4)})
+            if not self.estop_engaged and self.run_state == "paused" and self.pause_reason == "e-stop":
+                self.pause_reason = "e-stop released: resume to continue"
+        if self.estop_engaged and self.run_state in ("running", "resuming"):
+            self._pause("e-stop")
+
+    def _refuse_run(self, cmd: str) -> str:
+        """Why `cmd` (start / resume) may not run the scenario now ("" if it may)."""
+        self._follow_estop()
+        if self.estop_engaged:
+            return f"cannot {cmd}: the e-stop is engaged (release it first)"
+        return ""
+
+    def _robots(self) -> dict[str, Latest[RobotState]]:
+        """The state subscription of every robot of the scenario (made once per robot id)."""
+        for s in self.scenario.satellite:
+            if s.robot and s.robot not in self._robot_states:
+                self._robot_states[s.robot] = self.bus.latest(self.keys.robot_state(s.robot), RobotState)
+        return {s.robot: self._robot_states[s.robot] for s in self.scenario.satellite if s.robot}
+
+    def _begin_reconvergence(self, now_ns: int) -> bool:
+        """Resume, first phase: run state "resuming" (the scenario clock still stands still); every robot moves at
+        its bounded re-convergence speed onto the pose of its paused satellite. False if no robot was ever heard
+        from (nothing to wait for: a scenario without controllers, or a test's stand-ins)."""
+        if not any(r.count for r in self._robots().values()):
+            return False
+        self.run_state, self.pause_reason = "resuming", "re-converging the robots"
+        self._resume_ns = now_ns
+        self.reconvergences += 1
+        log.info("re-converging the robots before resuming", extra={"scenario_time_s": round(self.engine.time_s, 4)})
+        return True
+
+    def _check_reconvergence(self, now_ns: int) -> None:
+        """Resume, second phase: once every robot reports "converged" for a target of this resume, run on."""
+        waiting = []
+        for robot, latest in self._robots().items():
+            rec = latest.get()
+            if rec is None or latest.count == 0:
+                continue  # never heard from: see `_begin_reconvergence`
+            m = rec.msg
+            seen_resume = m.target_stamp is not None and m.target_stamp.to_ns() >= self._resume_ns
+            fresh = now_ns - rec.recv_ns <= ROBOT_STATE_FRESH_S * 1e9
+            if seen_resume and fresh and m.hold_reason == "converged":
+                continue
+            if seen_resume and m.mode == "holding" and m.hold_reason in RECONVERGE_FAILURES:
+                self._pause(f"re-convergence failed: {robot} holds ({m.hold_reason})")
+                return
+            waiting.append(robot)
+        if not waiting:
+            self._run_from(now_ns, "resumed")
+        elif now_ns - self._resume_ns > RECONVERGE_TIMEOUT_S * 1e9:
+            self._pause(f"re-convergence timed out after {RECONVERGE_TIMEOUT_S:g} s: {', '.join(waiting)}")
+
+    def _max_catchup_steps(self) -> int:
+        """Steps one tick may integrate to catch up with the clock. With contact computed from the ODS states
+        (`[contact] pose_source = "ods"`, two sensed satellites) two ticks' worth: the sensors compute each packet
+        from the states the ODS publishes, so a long catch-up (up to 200 steps after a stall of the loop) crossed
+        the first touch unopposed and came back as one packet over the whole jump, computed at a deep overlap and
+        applied in full — satellites thrown apart at metres per second (measured live: 136 steps, 49 N for 138 ms).
+        Beyond it the scenario clock slips (counted in `slipped_steps`) rather than jumps."""
+        if self._lockstep_contact is None:
+            sc = self.scenario
+            self._lockstep_contact = sc.contact.pose_source == "ods" and sum(1 for s in sc.satellite if s.sensor) > 1
+        return 2 * self.steps_per_tick if self._lockstep_contact else MAX_CATCHUP_STEPS
+
+    def _run_from(self, now_ns: int, verb: str) -> None:
+        """Run the scenario clock from the step reached: origin so that origin + steps·step = now. Measured wrenches
+        held from the standstill are dropped (sensed while nothing moved: never integrated)."""
+        self._origin_ns = now_ns - self._steps_done * self.step_ns
+        self.run_state, self.pause_reason = "running", ""
+        self._wait_since_ns = None
+        self.wrenches.clear()
+        log.info("scenario %s", verb, extra={"scenario_time_s": self.engine.time_s})
 
     def _reset(self) -> None:
         self.engine.reset()
@@ -242,10 +355,13 @@ class OdsNode(Node):
     def tick(self, now_ns: int) -> None:
         """Take wrenches, integrate up to `now`, publish states."""
         now_s = now_ns * 1e-9
-        if self.autostart and self.run_state == "loaded" and not self.missing_peers():
+        self._follow_estop()
+        if self.run_state == "resuming":
+            self._check_reconvergence(now_ns)
+        if self.autostart and self.run_state == "loaded" and not self.missing_peers() and not self.estop_engaged:
             self.autostart = False
             self.control(OdsControlRequest(command="start"))
-        if self.run_state == "running":
+        if self.run_state in ("running", "resuming"):
             missing = self.missing_peers()
             if missing and self.scenario.ods.pause_on_peer_loss:
                 self.lost_peer_events += 1
@@ -259,14 +375,19 @@ class OdsNode(Node):
                     self._wrench_stamp[i] = msg.source_stamp
                 f, t = w.force, w.torque
                 fa, ta = np.array((f.x, f.y, f.z)), np.array((t.x, t.y, t.z))
+                # whether a contact is in progress is known from the running scenario only: while it stands
+                # still no new contact is computed, and a resume must wait for packets as before the pause
+                running = self.run_state == "running"
                 if msg.apply_from_s is None:  # a measured wrench: zero-order hold with staleness
                     self.wrenches.submit(i, rec.recv_ns * 1e-9, fa, ta, msg.faulty)
-                    self._in_contact[i] = False
+                    self._in_contact[i] = self._in_contact[i] and not running
+                elif self.run_state in ("loaded", "stopped"):
+                    pass  # a packet of a run that was reset or stopped (in flight, or repeated): never applied
                 elif not msg.faulty:  # an emulated contact impulse: applied exactly once, for its interval
                     self.packets.add(i, msg.apply_from_s, msg.apply_for_s, fa, ta)
-                    self._in_contact[i] = True
+                    self._in_contact[i] = self._in_contact[i] or running
                 else:
-                    self._in_contact[i] = False
+                    self._in_contact[i] = self._in_contact[i] and not running
         force, torque = self.wrenches.current(now_s)
         self._stale = self.wrenches.stale
         if np.count_nonzero(force) or np.count_nonzero(torque):  # = .any(), without its Python wrapper
@@ -274,10 +395,11 @@ class OdsNode(Node):
         if self.run_state == "running" and self._origin_ns is not None:
             target = (now_ns - self._origin_ns) // self.step_ns
             todo = int(target - self._steps_done)
-            if todo > MAX_CATCHUP_STEPS:
-                self.slipped_steps += todo - MAX_CATCHUP_STEPS
-                self._origin_ns += (todo - MAX_CATCHUP_STEPS) * self.step_ns
-                todo = MAX_CATCHUP_STEPS
+            max_catchup = self._max_catchup_steps()
+            if todo > max_catchup:
+                self.slipped_steps += todo - max_catchup
+                self._origin_ns += (todo - max_catchup) * self.step_ns
+                todo = max_catchup
             step_s = self.scenario.ods.step_s
             n_sats = len(self._applied_f)
             if any(self._in_contact):  # emulated contact: one tick at a time (regular 2 ms contact packets);
@@ -364,6 +486,8 @@ class OdsNode(Node):
         details["contact_packet_timeouts"] = self.packet_timeouts
         details["contact_wait_s"] = round(self.contact_wait_s, 6)
         details["contact_packets_late"] = self.packets.late
+        details["estop"] = self.estop_engaged
+        details["reconvergences"] = self.reconvergences
         missing = self.missing_peers()
         if missing:
             details["missing"] = ", ".join(missing)

@@ -206,8 +206,11 @@ class ContactPackets:
         self._seen[index].append(key)
         q = self._queue[index]
         q.append([t_from, duration, f * self.force_scale, t * self.torque_scale])
-        if len(q) > 1 and q[-2][0] > t_from:  # keep start order (a packet overtaken in transport)
-            q[:] = deque(sorted(q, key=lambda e: e[0]))
+        if len(q) > 1 and q[-2][0] > t_from:  # keep start order (a packet overtaken in transport): insert it
+            entry, i = q.pop(), len(q)
+            while i > 0 and q[i - 1][0] > t_from:
+                i -= 1
+            q.insert(i, entry)
         return True
 
     def take(self, index: int, t0_s: float, step_s: float) -> tuple[np.ndarray, np.ndarray] | None:
