@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import ctypes
+import ctypes.util
 import logging
 import os
 import signal
@@ -23,6 +25,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
@@ -105,6 +108,28 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+#: prctl(2) option: the signal the kernel sends a process when its parent (the thread that forked it) dies.
+PR_SET_PDEATHSIG = 1
+_LIBC: ctypes.CDLL | None = None
+
+
+def die_with_parent(parent_pid: int, sig: int = signal.SIGTERM) -> Callable[[], None]:
+    """A `preexec_fn` making the child get `sig` when the supervisor dies, however it dies (SIGKILL included): a
+    service never runs on unsupervised. SIGTERM, so that it stops cleanly — a controller holds its robot, the
+    recorder finishes its file. The parent may die between the fork and the prctl: then the child exits at once.
+    libc is loaded here, before the fork (nothing is loaded in the child)."""
+    global _LIBC
+    if _LIBC is None:
+        _LIBC = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+    libc = _LIBC
+
+    def preexec() -> None:
+        if libc.prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0) != 0 or os.getppid() != parent_pid:
+            os._exit(70)
+
+    return preexec
+
+
 @dataclass
 class Child:
     """One supervised service process."""
@@ -164,7 +189,8 @@ class Supervisor:
     def plan(self) -> list[Child]:
         """The processes of this scenario."""
         sc = self.scenario
-        kids = [Child("ods", "ods", "ods", self._argv("ods"))]
+        recorded = bool(self.args.record) and not getattr(self.args, "allow_unrecorded", False)
+        kids = [Child("ods", "ods", "ods", self._argv("ods", *(["--require-recorder"] if recorded else [])))]
         for sat in sc.satellite:
             if sat.robot:
                 kids.append(Child(f"controller/{sat.robot}", "controller", sat.robot,
@@ -186,6 +212,7 @@ class Supervisor:
         child.proc = subprocess.Popen(
             child.argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
             start_new_session=True, cwd=str(Path(__file__).resolve().parents[1]),
+            preexec_fn=die_with_parent(os.getpid()),
         )
         sink = None
         if self.log_dir is not None:
@@ -345,6 +372,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dashboard-port", type=int, default=8080, help="dashboard port on 127.0.0.1 (default 8080)")
     p.add_argument("--record", default="", metavar="FILE.mcap", help="also run the recorder into this file")
     p.add_argument("--overwrite", action="store_true", help="let --record replace an existing file")
+    p.add_argument("--allow-unrecorded", action="store_true",
+                   help="with --record: the scenario may start, run and resume without a live recorder (by "
+                        "default the ODS refuses and pauses when the recorder is gone)")
     p.add_argument("--lab", default="", help="lab calibration (default: the scenario's)")
     p.add_argument("--key-prefix", default="emu", help="Zenoh key prefix")
     p.add_argument("--log-level", default="info", help="log level of every service")

@@ -171,7 +171,8 @@ class OdsNode(Node):
         alive = self.bus.alive_peers()
         if alive is None:
             return []
-        return [f"{p.service}/{p.ident}" for p in self.peers if (p.service, p.ident) not in alive]
+        return [f"{p.service}/{p.ident}" for p in [*self.peers, *self.extra_peers]
+                if (p.service, p.ident) not in alive]
 
     def _reply(self, ok: bool, message: str = "") -> OdsControlReply:
         return OdsControlReply(
@@ -247,6 +248,9 @@ class OdsNode(Node):
         self._robot_states: dict[str, Latest[RobotState]] = {}
         self._resume_ns = 0
         self.reconvergences = 0
+        self.estop_freeze_lag_s = 0.0  # see `_follow_estop`
+        #: Peers needed whatever the scenario (`require_recorder`): gate start/resume, lost → pause, like `peers`.
+        self.extra_peers: list[Peer] = []
         self._lockstep_contact: bool | None = None  # see `_max_catchup_steps` (per loaded scenario)
 
     def _follow_estop(self) -> None:
@@ -261,6 +265,10 @@ class OdsNode(Node):
             if not self.estop_engaged and self.run_state == "paused" and self.pause_reason == "e-stop":
                 self.pause_reason = "e-stop released: resume to continue"
         if self.estop_engaged and self.run_state in ("running", "resuming"):
+            if self.run_state == "running" and es is not None and self._origin_ns is not None:
+                # scenario time integrated after the e-stop reached this process (≤ one tick: it pauses before
+                # integrating the tick that takes it; negative if the clock was behind)
+                self.estop_freeze_lag_s = self.engine.time_s - (es.recv_ns - self._origin_ns) * 1e-9
             self._pause("e-stop")
 
     def _refuse_run(self, cmd: str) -> str:
@@ -269,6 +277,12 @@ class OdsNode(Node):
         if self.estop_engaged:
             return f"cannot {cmd}: the e-stop is engaged (release it first)"
         return ""
+
+    def require_recorder(self, ident: str = "recorder") -> None:
+        """The run is recorded: no start or resume while the recorder is not alive, and a running scenario pauses
+        when it is lost (a recording with a gap is worse than a paused run; `orbitemu up --allow-unrecorded`)."""
+        if Peer("recorder", ident) not in self.extra_peers:
+            self.extra_peers.append(Peer("recorder", ident))
 
     def _robots(self) -> dict[str, Latest[RobotState]]:
         """The state subscription of every robot of the scenario (made once per robot id)."""
@@ -487,6 +501,7 @@ class OdsNode(Node):
         details["contact_wait_s"] = round(self.contact_wait_s, 6)
         details["contact_packets_late"] = self.packets.late
         details["estop"] = self.estop_engaged
+        details["estop_freeze_lag_s"] = round(self.estop_freeze_lag_s, 6)
         details["reconvergences"] = self.reconvergences
         missing = self.missing_peers()
         if missing:

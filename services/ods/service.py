@@ -17,11 +17,16 @@ def _make(bus: ZenohBus, cfg: ServiceConfig, args: argparse.Namespace) -> OdsNod
     scenario = load_scenario(cfg.scenario)
     node = OdsNode(bus, Keys(cfg.key_prefix), scenario, cfg.scenario)
     node.autostart = bool(args.start)
+    if args.require_recorder:
+        node.require_recorder()
     return node
 
 
 def _extra(p: argparse.ArgumentParser) -> None:
     p.add_argument("--start", action="store_true", help="start the scenario as soon as every peer it needs is alive")
+    p.add_argument("--require-recorder", action="store_true",
+                   help="the run is recorded: refuse start/resume while no recorder is alive, pause when it is lost "
+                        "(`orbitemu up --record` passes it, unless --allow-unrecorded)")
 
 
 def main(argv: list[str] | None = None) -> int:

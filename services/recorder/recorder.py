@@ -32,6 +32,12 @@ log = logging.getLogger("orbitemu.recorder")
 DEFAULT_RATE_HZ = 50.0
 #: Queue bound [messages]; beyond it the oldest are dropped and counted (≈ 20 s at 5,000 msg/s).
 DEFAULT_QUEUE_MAX = 100_000
+#: Oldest a chunk may get before it is closed, flushed and fsynced [s]. A SIGKILL loses the open chunk and what is
+#: still queued (≤ one drain period, 1/DEFAULT_RATE_HZ = 0.02 s): 0.08 + 0.02 = 0.1 s at most (issue 14; measured in
+#: docs/recording.md). The writer's own default (1 s) stays for `simulate`, whose chunks fill by size first.
+DEFAULT_CHUNK_S = 0.08
+#: Longest one drain may write before the tick ends [s] (the rest waits in the queue for the next tick).
+DRAIN_BUDGET_S = 0.05
 
 
 class RecorderNode(Node):
@@ -74,11 +80,16 @@ class RecorderNode(Node):
         self._q.append((key, payload, recv_ns))
 
     def drain(self) -> int:
-        """Write everything queued; returns how many samples were written."""
+        """Write what was queued when called; returns how many samples were written. Bounded by the queue's length
+        at the start: with samples arriving faster than they are written, `while q` never returned — the tick never
+        ended, no chunk was closed by age and no status went out (seen on a loaded machine: ticks of 10 s)."""
         n = 0
         q = self._q
         w = self.writer
-        while q:
+        deadline = time.perf_counter() + DRAIN_BUDGET_S
+        for i in range(len(q)):
+            if i & 63 == 63 and time.perf_counter() > deadline:
+                break  # the rest next tick: the loop stays live (age-closed chunks, status) when it falls behind
             try:
                 key, payload, recv_ns = q.popleft()
             except IndexError:
@@ -110,7 +121,11 @@ class RecorderNode(Node):
 
     def close(self) -> None:
         """Write what is left and finish the file."""
-        self.drain()
+        while self._q:  # everything queued, in budget-sized drains (stop if one makes no progress)
+            before = len(self._q)
+            self.drain()
+            if len(self._q) >= before:
+                break
         self.writer.close()
         log.info("recording closed", extra={"files": ",".join(str(p) for p in self.writer.parts),
                                             "messages": self.writer.message_count, "dropped": self.dropped})
@@ -128,7 +143,7 @@ def add_recorder_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--split-mb", type=float, default=None, help="start a new file every N MB")
     g.add_argument("--split-s", type=float, default=None, help="start a new file every N s")
     g.add_argument("--chunk-s", type=float, default=None,
-                   help="close a chunk at most this old [s] (what a crash can lose; default 1)")
+                   help=f"close a chunk at most this old [s] (what a crash can lose; default {DEFAULT_CHUNK_S:g})")
     g.add_argument("--chunk-kb", type=float, default=None, help="chunk size [KiB] (default 256)")
     g.add_argument("--compression", choices=sorted(COMPRESSIONS), default=None, help="chunk compression (zstd)")
     g.add_argument("--no-fsync", dest="fsync", action="store_false", default=None,
@@ -168,7 +183,7 @@ def make_recorder(bus: ZenohBus, cfg: ServiceConfig, args: argparse.Namespace) -
             Path(out),
             overwrite=bool(_option(args, opts, "overwrite", False)),
             chunk_size=int(chunk_kb * 1024),
-            max_chunk_age_s=float(_option(args, opts, "chunk_s", 1.0)),
+            max_chunk_age_s=float(_option(args, opts, "chunk_s", DEFAULT_CHUNK_S)),
             compression=str(_option(args, opts, "compression", "zstd")),
             split_bytes=int(float(split_mb) * 1e6) if split_mb else None,
             split_s=_option(args, opts, "split_s", None),

@@ -26,6 +26,7 @@ import platform
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Mapping
 from importlib.metadata import PackageNotFoundError, version
@@ -61,6 +62,47 @@ STATIC_TF_PERIOD_S = 1.0
 _MESSAGE_OVERHEAD_B = 31
 #: Chunks are never closed by the mcap library itself: we close them by size and age (and flush after).
 _NEVER = 1 << 62
+
+
+class _Syncer:
+    """fsync off the writing thread: the recorder's loop hands each closed chunk to the page cache (what a killed
+    process cannot lose any more) and goes on; this thread makes it durable. An fsync blocked for seconds by a busy
+    disk (measured on a loaded machine: ticks of 3.5 s) then no longer holds up the loop, whose queue is what a
+    SIGKILL loses."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()  # held during an fsync; closing the file takes it too
+        self._want = threading.Event()
+        self._fd = -1
+        self._stopping = False
+        self.syncs = 0
+        self.errors = 0
+        self._thread = threading.Thread(target=self._run, name="recorder-fsync", daemon=True)
+        self._thread.start()
+
+    def request(self, fd: int) -> None:
+        """Ask for an fsync of `fd` (coalesced with pending requests)."""
+        self._fd = fd
+        self._want.set()
+
+    def _run(self) -> None:
+        while True:
+            self._want.wait()
+            self._want.clear()
+            if self._stopping:
+                return
+            with self.lock:
+                try:
+                    os.fsync(self._fd)
+                    self.syncs += 1
+                except OSError:  # the part was closed meanwhile (it was fsynced on closing)
+                    self.errors += 1
+
+    def stop(self) -> None:
+        """End the thread (after a pending fsync)."""
+        self._stopping = True
+        self._want.set()
+        self._thread.join(timeout=30)
 
 
 class _Stamped(msgspec.Struct):
@@ -217,7 +259,8 @@ class RecordingWriter:
             attachments: name → (media type, bytes), written to every part (see `attachments_for`).
             metadata: extra metadata records name → {key: value}.
             frame_transforms: also write poses as `foxglove.FrameTransform` channels.
-            fsync: fsync the file after each chunk (machine-crash safety; costs a disk sync per chunk).
+            fsync: fsync the file after each chunk (machine-crash safety), on a thread of its own so that a slow
+                disk never holds up the writing; synchronously when a part is closed.
             environment: add host, start time, versions and git revision to `orbitemu.recording`; False gives
                 byte-identical files for identical inputs (deterministic simulation).
         """
@@ -246,6 +289,7 @@ class RecordingWriter:
         self.split_ns = round(split_s * 1e9) if split_s else None
         self.frame_transforms = frame_transforms
         self.fsync = fsync
+        self._syncer = _Syncer() if fsync else None
         self.attachments = dict(attachments or {})
         self._metadata: dict[str, dict[str, str]] = {}
         base = environment_metadata() if environment else {"orbitemu_version": _pkg_version("orbitemu")}
@@ -288,7 +332,11 @@ class RecordingWriter:
         self._file.flush()
         if self.fsync:
             os.fsync(self._file.fileno())
-        self._file.close()
+        if self._syncer is not None:
+            with self._syncer.lock:
+                self._file.close()
+        else:
+            self._file.close()
 
     def _maybe_split(self, log_time_ns: int) -> None:
         if self._part_t0 is None:
@@ -411,8 +459,8 @@ class RecordingWriter:
     # ---- crash safety -----------------------------------------------------------------------------------------
     def _flush_chunk(self) -> None:
         self._writer.flush()  # closes the chunk (with its message index) and flushes the stream
-        if self.fsync:
-            os.fsync(self._file.fileno())
+        if self._syncer is not None:
+            self._syncer.request(self._file.fileno())
         self._chunk_bytes = 0
         self._chunk_t0 = None
 
@@ -432,6 +480,8 @@ class RecordingWriter:
             return
         self._closed = True
         self._close_part()
+        if self._syncer is not None:
+            self._syncer.stop()
 
     @property
     def closed(self) -> bool:

@@ -1,0 +1,170 @@
+"""Kill schedule (issue 14, item 6): every process of a live `orbitemu up collision --headless --record` in turn.
+
+Each service is killed with SIGKILL while the scenario runs: the surviving controllers hold within 0.5 s, the ODS
+pauses (or, when the ODS is the victim, the controllers hold on the stale target), a replacement process started
+by the test does not make anything run by itself, and only the operator's command runs the scenario again. The
+recorder's file opens through the reading path of `orbitemu review` and has lost at most 0.1 s. Then the
+supervisor itself: no child outlives it by more than 2 s, and the recorder it took along finishes a file the
+standard mcap reader opens.
+
+Synchronised on published state and liveliness (never fixed sleeps, except the "nothing happens by itself"
+window, which is the subject of the check); every process is killed in a `finally`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import time
+from pathlib import Path
+
+import pytest
+
+from services.interfaces.messages import RobotState, SatelliteState
+from services.recorder.reading import load_recording
+from services.recorder.recover import is_complete, scan
+from tests.support import Proc, ZenohTap, child_pids, free_port, orbitemu, wait_until
+
+pytestmark = [pytest.mark.live, pytest.mark.faults]
+
+ROBOTS = ("robot_1", "robot_2")
+HOLD_S = 0.5  # issue 14: controllers hold within 0.5 s of a fault
+ORPHAN_S = 2.0  # issue 14: no child outlives the supervisor by more than 2 s
+RECORDER_LOSS_S = 0.1  # issue 14: a SIGKILL of the recorder loses at most 0.1 s
+
+
+def cmdline(pid: int) -> list[str]:
+    return [a for a in Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0") if a]
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    with contextlib.suppress(OSError):  # a zombie (not reaped yet) counts as gone
+        if Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] == "Z":
+            return False
+    return True
+
+
+def run_state(tap: ZenohTap) -> str:
+    m = tap.last("emu/sat/sat1/state")
+    return m.run_state if isinstance(m, SatelliteState) else ""
+
+
+def held_within(tap: ZenohTap, robots: tuple[str, ...], t0_ns: int) -> float:
+    """Seconds from t0 until every robot in `robots` published a holding state (bounded wait)."""
+    def all_held() -> float | None:
+        firsts = []
+        for r in robots:
+            t = next((t for t, m in tap.of(f"emu/robot/{r}/state", t0_ns)
+                      if isinstance(m, RobotState) and m.mode == "holding"), None)
+            if t is None:
+                return None
+            firsts.append(t)
+        return (max(firsts) - t0_ns) * 1e-9
+
+    return float(wait_until(all_held, 10, f"{robots} to hold"))  # type: ignore[arg-type]
+
+
+def resume_on_command(tap: ZenohTap, command: str = "resume") -> None:
+    """Nothing runs by itself for 0.5 s; then the command runs it (after the robots' re-convergence)."""
+    since = time.time_ns()
+    time.sleep(0.5)
+    assert all(m.run_state != "running" for _, m in tap.of("emu/sat/sat1/state", since)), "ran by itself"
+    wait_until(lambda: tap.ods(command).ok, 20, f"the ODS to accept {command}")
+    try:
+        wait_until(lambda: run_state(tap) == "running", 30, "the scenario to run again")
+    except AssertionError as err:
+        robots = {r: (m.mode, m.hold_reason, round(m.position_error_m, 5)) for r in ROBOTS
+                  if isinstance(m := tap.last(f"emu/robot/{r}/state"), RobotState)}
+        raise AssertionError(f"{err}: ODS {tap.ods('status')}; robots {robots}") from None
+
+
+@pytest.mark.timeout(600)
+def test_every_service_killed_in_turn_holds_pauses_and_resumes_only_on_command(tmp_path: Path) -> None:
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    record = tmp_path / "run.mcap"
+    up = Proc(orbitemu("up", "collision", "--headless", "--no-start", "--zenoh-port", str(port), "--quiet",
+                       "--record", str(record)))
+    replacements: list[Proc] = []
+    tap = None
+    try:
+        up.wait_line(r"^zenoh: ", 60)
+        tap = ZenohTap(endpoint)
+        up.wait_line(r"all services alive", 120)
+        pids = child_pids(up)
+        tap.start()
+        wait_until(lambda: run_state(tap) == "running", 10, "running")
+        # children first (the ODS last: its replacement starts a new scenario), then the supervisor (below)
+        for victim in ("recorder", "ftsensor/ft_2", "controller/robot_2", "ftsensor/ft_1", "controller/robot_1",
+                       "ods"):
+            argv = cmdline(pids[victim])
+            if victim == "recorder":
+                argv[argv.index("--out") + 1] = str(tmp_path / "run2.mcap")
+            t_kill = time.time_ns()
+            os.kill(pids[victim], signal.SIGKILL)
+            survivors = tuple(r for r in ROBOTS if victim != f"controller/{r}")
+            held = held_within(tap, survivors, t_kill)
+            assert held <= HOLD_S, (victim, held)
+            if victim != "ods":
+                wait_until(lambda: run_state(tap) == "paused", 5, f"the ODS to pause after {victim}")
+                assert not tap.ods("resume").ok  # not without the lost service
+            if victim == "recorder":
+                # the file up to the kill: read as `orbitemu review` reads it (recovering on the fly)
+                rep = scan(record)
+                assert not rep.complete and rep.messages > 0
+                lost_s = t_kill * 1e-9 - rep.last_log_time_ns * 1e-9
+                print(f"recorder SIGKILL: the last message kept was received {lost_s * 1e3:.1f} ms before the kill")
+                assert lost_s <= RECORDER_LOSS_S, lost_s
+                with pytest.warns(Warning):
+                    assert load_recording(record).channels["emu/sat/sat1/state"].table()
+            replacements.append(Proc(argv))
+            name = {"ods": "ods/ods", "recorder": "recorder/recorder"}.get(victim, victim)
+            tap.wait_alive([name], 120)
+            print(f"{victim}: robots held {held * 1e3:.0f} ms after the kill")
+            resume_on_command(tap, "start" if victim == "ods" else "resume")
+        # the supervisor: SIGKILL; every child it started (none of ours) is gone within 2 s
+        children = [p for n, p in child_pids(up).items() if alive(p)]
+        assert children
+        t_kill = time.monotonic()
+        os.kill(up.proc.pid, signal.SIGKILL)
+        wait_until(lambda: not any(alive(p) for p in children), ORPHAN_S, "the supervisor's children to exit")
+        print(f"supervisor SIGKILL: every child gone {time.monotonic() - t_kill:.2f} s later")
+    finally:
+        if tap is not None:
+            tap.close()
+        for r in replacements:
+            r.stop()
+        up.stop()
+        for p in child_pids(up).values():
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p, signal.SIGKILL)
+
+
+@pytest.mark.timeout(300)
+def test_supervisor_killed_takes_its_services_and_the_recording_is_finished(tmp_path: Path) -> None:
+    """SIGKILL of `orbitemu up`: its services get SIGTERM from the kernel (parent-death signal), stop cleanly
+    within 2 s — the recorder with a complete file the standard reader opens."""
+    port = free_port()
+    record = tmp_path / "run.mcap"
+    up = Proc(orbitemu("up", "collision", "--headless", "--zenoh-port", str(port), "--quiet", "--record",
+                       str(record)))
+    try:
+        up.wait_line(r"scenario collision: running", 120)
+        children = list(child_pids(up).values())
+        assert len(children) == 6 and all(alive(p) for p in children)
+        t_kill = time.monotonic()
+        os.kill(up.proc.pid, signal.SIGKILL)
+        wait_until(lambda: not any(alive(p) for p in children), ORPHAN_S, "the supervisor's children to exit")
+        print(f"supervisor SIGKILL: every child gone {time.monotonic() - t_kill:.2f} s later")
+        assert is_complete(record), "the recorder did not finish its file on SIGTERM"
+        assert load_recording(record).channels["emu/robot/robot_1/state"].table()
+    finally:
+        up.stop()
+        for p in child_pids(up).values():
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p, signal.SIGKILL)
