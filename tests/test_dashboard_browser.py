@@ -6,8 +6,9 @@
    the page loads, the 3D canvas renders (screenshot `artifacts/dashboard.png`, pixel variance checked), clicking
    Start makes both satellites move (seen by a Zenoh subscriber here), moving the P slider changes the
    controller's gain (read back through the gains queryable), the e-stop button holds both robots within 0.5 s
-   (RobotState mode "holding", hold_reason "estop"), "Release e-stop" lifts the latch and both robots resume
-   tracking, and killing a sensor service turns its health row red.
+   (RobotState mode "holding", hold_reason "estop"), "Release e-stop" lifts the latch but moves nothing (both
+   hold on the e-stop's pause, the page says "awaiting resume"), "Resume" re-converges them and they track again,
+   and killing a sensor service turns its health row red.
 
 Synchronisation is on process output, liveliness, replies and published state; every wait is bounded and every
 child process is killed in a `finally`. Chromium's software renderer is slow on a loaded CI box, hence the
@@ -411,33 +412,44 @@ def test_live_scenario_start_gains_estop_and_health() -> None:
                 f"robots held {elapsed:.3f} s after the page's click (allowed {ESTOP_HOLD_S}); e-stop on the bus "
                 f"{on_bus:.3f} s after it")
 
-            # Release: the latched e-stop is lifted and both robots resume tracking their satellites — or, if the
-            # e-stop lasted long (a slow page), hold on the workspace box: the ODS runs on during an e-stop, and the
-            # contact is felt between the mockups, which stand still, so the satellites can pass each other and
-            # leave the robots' box (seen once in 8 runs, 1.8 s from click to release). Either way: not the e-stop.
+            # Release: the latched e-stop is lifted, but the e-stop froze the scenario too (the ODS paused), so the
+            # robots hold on the pause — re-armed, not moving — and the page says so; only Resume (Run tab) moves
+            # them: slowly back onto their paused satellites, then tracking again.
             t_release = time.monotonic()
             page.get_by_role("button", name="Release e-stop").click()
 
-            def released(m: RobotState) -> bool:
-                return m.mode == "tracking" or (m.mode == "holding" and m.hold_reason == "workspace_limit")
-
-            def both_tracking() -> float | None:
-                states = {m.robot_id: m for m in obs.robots_since(t_release)}
-                if all(r in states and released(states[r]) for r in ("robot_1", "robot_2")):
-                    return time.monotonic() - t_release
+            def both(pred: object, since: float) -> float | None:
+                states = {m.robot_id: m for m in obs.robots_since(since)}
+                if all(r in states and pred(states[r]) for r in ("robot_1", "robot_2")):  # type: ignore[operator]
+                    return time.monotonic() - since
                 return None
 
-            try:
-                resumed = wait_for(both_tracking, STATE_S, "both robots to resume tracking after the release")
-            except AssertionError as err:
-                last = {m.robot_id: (m.mode, m.hold_reason) for m in obs.robots_since(t_release)}
-                seen = [(round(t - t_release, 3), e, src, why) for t, e, src, why in obs.estops if t > t_release - 1]
+            def diagnose(err: AssertionError, since: float) -> AssertionError:
+                last = {m.robot_id: (m.mode, m.hold_reason) for m in obs.robots_since(since)}  # type: ignore
+                seen = [(round(t - since, 3), e, src, why) for t, e, src, why in obs.estops if t > since - 1]  # type: ignore
                 logs = [ln.strip()[:300] for ln in list(up.lines)  # type: ignore[union-attr]
-                        if re.search(r"protective|e-stop|paused|msg=\"mode", ln)]
-                raise AssertionError(f"{err}; last robot states: {last}; e-stop messages from 1 s before the "
-                                     f"release click on (s after it, engaged, source, reason): {seen[:12]}; "
-                                     f"service log: {logs[-25:]}") from None
-            print(f"release: both robots released {resumed:.3f} s after the click")
+                        if re.search(r"protective|e-stop|paused|resum|msg=\"mode", ln)]
+                return AssertionError(f"{err}; last robot states: {last}; e-stop messages from 1 s before on (s "
+                                      f"after, engaged, source, reason): {seen[:12]}; service log: {logs[-25:]}")
+
+            try:
+                wait_for(lambda: both(lambda m: (m.mode, m.hold_reason) == ("holding", "paused"), t_release),
+                         STATE_S, "both robots to hold on the e-stop's pause after the release")
+                page.get_by_text("awaiting resume").wait_for(timeout=STATE_S * 1000)
+            except AssertionError as err:
+                raise diagnose(err, t_release) from None
+            page.get_by_role("tab", name="Run").click()
+            t_resume = time.monotonic()
+            page.get_by_role("button", name="Resume", exact=True).click()
+            try:
+                resumed = wait_for(lambda: both(lambda m: m.mode == "tracking", t_resume), STATE_S,
+                                   "both robots to re-converge and track after the resume")
+            except AssertionError as err:
+                raise diagnose(err, t_resume) from None
+            with obs.lock:  # between the release and the resume nothing tracked: re-armed, not moving
+                between = [m for t, m in obs.robots if t_release < t < t_resume]
+            assert between and all(m.mode == "holding" for m in between), {(m.mode, m.hold_reason) for m in between}
+            print(f"release and resume: both robots tracking {resumed:.3f} s after the resume click")
             page.get_by_text("released (dashboard)").wait_for(timeout=STATE_S * 1000)
 
             # Kill one service: its row turns red ("gone").

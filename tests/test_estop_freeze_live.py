@@ -20,8 +20,9 @@ import zenoh
 
 from services.interfaces import codec
 from services.interfaces.lab import load_lab
-from services.interfaces.messages import EStop, RobotState, SatelliteState, ServiceStatus, Time
+from services.interfaces.messages import EStop, OdsControlReply, RobotState, SatelliteState, ServiceStatus, Time
 from services.interfaces.scenario import SCENARIO_DIR, load_scenario
+from services.runtime.zenoh_bus import QueryError
 from services.sim import Simulation
 from tests.support import running_up, wait_until
 
@@ -72,6 +73,17 @@ def outcome(msgs: list[tuple[str, object]]) -> dict[str, float]:
     return {**v, "e": -(v["sat1"] - v["sat2"]) / (v0["sat1"] - v0["sat2"])}
 
 
+def ods(tap: object, command: str) -> OdsControlReply:
+    """An ODS command, retried while no reply comes in time (a busy machine); a refusal is returned."""
+    def once() -> OdsControlReply | None:
+        try:
+            return tap.ods(command, timeout_s=5.0)  # type: ignore[attr-defined,no-any-return]
+        except QueryError:
+            return None
+
+    return wait_until(once, 30, f"a reply to {command}")  # type: ignore[return-value]
+
+
 def run_state(tap: object) -> str:
     m = tap.last("emu/sat/sat1/state")  # type: ignore[attr-defined]
     return m.run_state if m is not None else ""
@@ -111,12 +123,12 @@ def test_live_stop_in_contact_freezes_and_resumes_to_the_simulated_outcome(
         if kind == "estop":
             put(True)
         else:
-            assert tap.ods("pause").ok
+            assert ods(tap, "pause").ok
         wait_until(lambda: run_state(tap) == "paused", 10, "the pause")
         time.sleep(FREEZE_S)  # the freeze itself is the subject: the scenario must stand still through it
         frozen = scenario_time(tap)
         if kind == "estop":
-            refused = tap.ods("resume")
+            refused = ods(tap, "resume")
             assert not refused.ok and "e-stop is engaged" in refused.message, refused
             put(False)
             wait_until(lambda: "resume" in ods_status(tap, t_cmd), 10, "the release at the ODS")
@@ -131,7 +143,7 @@ def test_live_stop_in_contact_freezes_and_resumes_to_the_simulated_outcome(
                 qs = [m.q for m in held if m.robot_id == rid]  # type: ignore[attr-defined]
                 assert max(abs(a - b) for q in qs for a, b in zip(q, qs[0], strict=True)) < 1e-6, rid
         t_resume = time.time_ns()
-        reply = tap.ods("resume")
+        reply = ods(tap, "resume")
         assert reply.ok and reply.state in ("resuming", "running"), reply
         wait_until(lambda: run_state(tap) == "running", 30, "the robots to re-converge and the run on")
         t_running = time.time_ns()
@@ -146,8 +158,8 @@ def test_live_stop_in_contact_freezes_and_resumes_to_the_simulated_outcome(
     assert paused and min(paused) == max(paused) == frozen  # stood still from the pause to the run on
     assert 2.55 < frozen < 3.30, f"the command missed the contact (frozen at {frozen} s): the test proves nothing"
     if kind == "estop":
-        ods = [m for k, m, t in msgs if isinstance(m, ServiceStatus) and m.service == "ods" and t > t_cmd]
-        lag = next(float(m.details["estop_freeze_lag_s"]) for m in ods if m.details.get("estop"))
+        statuses = [m for k, m, t in msgs if isinstance(m, ServiceStatus) and m.service == "ods" and t > t_cmd]
+        lag = next(float(m.details["estop_freeze_lag_s"]) for m in statuses if m.details.get("estop"))
         assert lag <= tick_s + 1e-9, lag  # integrated at most one tick after the e-stop reached the ODS
         first_paused = next(t for t, m in states if t > t_cmd and m.run_state == "paused")
         print(f"e-stop → first paused state {(first_paused - t_cmd) * 1e-6:.1f} ms; freeze lag {lag * 1e3:.3f} ms")

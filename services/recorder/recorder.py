@@ -117,7 +117,16 @@ class RecorderNode(Node):
         return "recording", str(self.writer.parts[-1]), {
             "received": self.received, "written": self.written, "dropped": self.dropped, "filtered": self.filtered,
             "errors": self.errors, "queued": len(self._q), "parts": len(self.writer.parts),
+            "lag_s": round(self.lag_s(), 4),
         }
+
+    def lag_s(self) -> float:
+        """How long the oldest queued sample has waited [s] (0 when the recorder keeps up): what a kill loses on
+        top of the open chunk."""
+        try:
+            return max(0.0, (self._clock_ns() - self._q[0][2]) * 1e-9)
+        except IndexError:
+            return 0.0
 
     def close(self) -> None:
         """Write what is left and finish the file."""

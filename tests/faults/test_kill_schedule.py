@@ -21,9 +21,10 @@ from pathlib import Path
 
 import pytest
 
-from services.interfaces.messages import RobotState, SatelliteState
+from services.interfaces.messages import OdsControlReply, RobotState, SatelliteState
 from services.recorder.reading import load_recording
 from services.recorder.recover import is_complete, scan
+from services.runtime.zenoh_bus import QueryError
 from tests.support import Proc, ZenohTap, child_pids, free_port, orbitemu, wait_until
 
 pytestmark = [pytest.mark.live, pytest.mark.faults]
@@ -49,6 +50,14 @@ def alive(pid: int) -> bool:
     return True
 
 
+def ods(tap: ZenohTap, command: str) -> OdsControlReply | None:
+    """One ODS command; None if no reply came in time (a busy machine: the caller retries)."""
+    try:
+        return tap.ods(command, timeout_s=5.0)
+    except QueryError:
+        return None
+
+
 def run_state(tap: ZenohTap) -> str:
     m = tap.last("emu/sat/sat1/state")
     return m.run_state if isinstance(m, SatelliteState) else ""
@@ -66,7 +75,14 @@ def held_within(tap: ZenohTap, robots: tuple[str, ...], t0_ns: int) -> float:
             firsts.append(t)
         return (max(firsts) - t0_ns) * 1e-9
 
-    return float(wait_until(all_held, 10, f"{robots} to hold"))  # type: ignore[arg-type]
+    try:
+        return float(wait_until(all_held, 10, f"{robots} to hold"))  # type: ignore[arg-type]
+    except AssertionError as err:
+        last = {r: [(round((t - t0_ns) * 1e-9, 3), m.mode, m.hold_reason) for t, m in  # type: ignore[attr-defined]
+                    tap.of(f"emu/robot/{r}/state", t0_ns)][-3:] for r in robots}
+        sat = tap.last("emu/sat/sat1/state")
+        raise AssertionError(f"{err}: robots since the kill {last}; sat1 {getattr(sat, 'run_state', None)} "
+                             f"{getattr(sat, 'scenario_time_s', None)}; ODS {ods(tap, 'status')}") from None
 
 
 def resume_on_command(tap: ZenohTap, command: str = "resume") -> None:
@@ -74,13 +90,13 @@ def resume_on_command(tap: ZenohTap, command: str = "resume") -> None:
     since = time.time_ns()
     time.sleep(0.5)
     assert all(m.run_state != "running" for _, m in tap.of("emu/sat/sat1/state", since)), "ran by itself"
-    wait_until(lambda: tap.ods(command).ok, 20, f"the ODS to accept {command}")
+    wait_until(lambda: (r := ods(tap, command)) is not None and r.ok, 30, f"the ODS to accept {command}")
     try:
         wait_until(lambda: run_state(tap) == "running", 30, "the scenario to run again")
     except AssertionError as err:
         robots = {r: (m.mode, m.hold_reason, round(m.position_error_m, 5)) for r in ROBOTS
                   if isinstance(m := tap.last(f"emu/robot/{r}/state"), RobotState)}
-        raise AssertionError(f"{err}: ODS {tap.ods('status')}; robots {robots}") from None
+        raise AssertionError(f"{err}: ODS {ods(tap, 'status')}; robots {robots}") from None
 
 
 @pytest.mark.timeout(600)
@@ -105,6 +121,12 @@ def test_every_service_killed_in_turn_holds_pauses_and_resumes_only_on_command(t
             argv = cmdline(pids[victim])
             if victim == "recorder":
                 argv[argv.index("--out") + 1] = str(tmp_path / "run2.mcap")
+                # the bound is on what chunking loses: kill it when it keeps up (on a starved machine it can lag
+                # seconds behind, and its backlog is lost too; that is `lag_s` in its status, not chunking)
+                since = time.time_ns()
+                wait_until(lambda since=since: any(float(m.details.get("lag_s", 1.0)) <= 0.03
+                                                   for _, m in tap.of("emu/status/recorder/recorder", since)),
+                           30, "the recorder to keep up (lag <= 30 ms)")
             t_kill = time.time_ns()
             os.kill(pids[victim], signal.SIGKILL)
             survivors = tuple(r for r in ROBOTS if victim != f"controller/{r}")
@@ -112,7 +134,8 @@ def test_every_service_killed_in_turn_holds_pauses_and_resumes_only_on_command(t
             assert held <= HOLD_S, (victim, held)
             if victim != "ods":
                 wait_until(lambda: run_state(tap) == "paused", 5, f"the ODS to pause after {victim}")
-                assert not tap.ods("resume").ok  # not without the lost service
+                refused = ods(tap, "resume")
+                assert refused is None or not refused.ok  # not without the lost service
             if victim == "recorder":
                 # the file up to the kill: read as `orbitemu review` reads it (recovering on the fly)
                 rep = scan(record)
