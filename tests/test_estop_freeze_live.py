@@ -100,6 +100,7 @@ def scenario_time(tap: object) -> float:
     return m.scenario_time_s if m is not None else -1.0
 
 
+@pytest.mark.timeout(600)
 @pytest.mark.parametrize("kind", ["estop", "pause"])
 def test_live_stop_in_contact_freezes_and_resumes_to_the_simulated_outcome(
     kind: str, soft: tuple[str, dict[str, float]]
