@@ -72,12 +72,15 @@ class Overrides:
         robot_backend: robot id → backend ("sim" | "ur_rtde"), instead of the scenario's.
         sensor_backend: sensor id → backend ("sim" | "can" | "can_emulator"), instead of the scenario's.
         seed: seed of the simulated sensors' noise.
+        require_recorder: the run is recorded (`orbitemu up --record`, unless `--allow-unrecorded`): the ODS
+            refuses start/resume while no recorder is alive and pauses when it is lost.
     """
 
     simulate: bool = False
     robot_backend: Mapping[str, str] = field(default_factory=dict)
     sensor_backend: Mapping[str, str] = field(default_factory=dict)
     seed: int = 0
+    require_recorder: bool = False
 
     def __post_init__(self) -> None:
         for rid, kind in self.robot_backend.items():
@@ -135,6 +138,11 @@ class OdsPlan:
     phase_s: float
     #: (service, id) of every peer whose liveliness gates the start
     peers: tuple[tuple[str, str], ...]
+    #: contact from the ODS states between two sensed satellites: the sensors compute each packet from the states
+    #: the ODS publishes, so one tick catches up at most two ticks' worth of steps (`OdsNode._max_catchup_steps`)
+    lockstep_contact: bool
+    #: a recorded run: start/resume need a live recorder, losing it pauses (`Overrides.require_recorder`)
+    require_recorder: bool
 
     @property
     def specs(self) -> list[SatelliteSpec]:
@@ -436,6 +444,10 @@ def _control_params(scenario: Scenario, robot_id: str) -> ControllerParams:
         workspace_min_m=lo,
         workspace_max_m=hi,
         feedforward_s=float(_or(sf.feedforward_s, d.feedforward_s)),
+        reconverge_speed_mps=float(_or(sf.reconverge_speed_mps, d.reconverge_speed_mps)),
+        reconverge_rate_radps=float(_or(sf.reconverge_rate_radps, d.reconverge_rate_radps)),
+        reconverge_tolerance_m=float(_or(sf.reconverge_tolerance_m, d.reconverge_tolerance_m)),
+        reconverge_tolerance_rad=float(_or(sf.reconverge_tolerance_rad, d.reconverge_tolerance_rad)),
     )
 
 
@@ -474,6 +486,8 @@ def compile_plan(scenario: Scenario, lab: Lab, overrides: Overrides | None = Non
         wrench_timeout_s=ods.wrench_timeout_s, pause_on_peer_loss=ods.pause_on_peer_loss, phase_s=PHASE_ODS_S,
         peers=tuple([("controller", s.robot) for s in sats if s.robot] + [("ftsensor", s.sensor) for s in sats
                                                                           if s.sensor]),
+        lockstep_contact=scenario.contact.pose_source == "ods" and sum(1 for s in sats if s.sensor) > 1,
+        require_recorder=ov.require_recorder,
     )
     contact = _contact_params(scenario)
     gravity = (0.0, 0.0, -lab.lab.gravity_mps2)

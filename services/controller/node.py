@@ -46,6 +46,8 @@ TARGET_EVERY = 5
 HOLD_RUN_STATES = ("paused", "stopped")
 #: A robot whose joints turn faster than this is moving: it does not switch scenario [rad/s].
 MOVING_RAD_S = 1e-3
+#: Run state of the ODS while a resume waits for the robots: move onto the paused pose at the bounded speed.
+RESUMING_RUN_STATE = "resuming"
 
 
 def solver_for(plan: ControllerPlan, model: Ur10eModel) -> IKSolver:
@@ -254,17 +256,20 @@ class ControllerNode(Node):
         rec = self._sat_state.get() if not self.unassigned else None
         target = None
         hold = ""
+        converge = False
         if rec is not None:
             st = rec.msg
             target = self._target(st)
             fresh = now_s - st.timestamp.to_s() <= self.plan.control.stale_timeout_s
             if st.run_state in HOLD_RUN_STATES and fresh:  # a stale state says nothing: the core reports stale
                 hold = "paused"
+            converge = st.run_state == RESUMING_RUN_STATE
             ws = st.wrench_stamp.to_ns() if st.wrench_stamp is not None else -1
             if ws != self._last_wrench_stamp and ws > 0:
                 self._last_wrench_stamp = ws
                 self.latency_s = now_s - ws * 1e-9
-        out = self.core.update(now_s, meas.q, target, self._estop_engaged, meas.protective_stop, hold=hold)
+        out = self.core.update(now_s, meas.q, target, self._estop_engaged, meas.protective_stop, hold=hold,
+                               converge=converge)
         self.last_output = out
         # The robot's servo consumes one set-point per nominal cycle (UR: RTDE at 500 Hz on the robot's clock);
         # a late tick means the servo kept following the previous set-point for the extra time.

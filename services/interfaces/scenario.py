@@ -141,6 +141,13 @@ class Safety(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     workspace_max_m: Vec3 | None = None
     #: latency feed-forward horizon [s]; absent = the controller's default (the sim servo lag)
     feedforward_s: NonNeg | None = None
+    #: Resume after a pause or an e-stop: the TCP first re-converges onto the paused satellite's pose along a
+    #: straight line at most this fast [m/s] and turning at most this fast [rad/s] (docs/controller.md).
+    reconverge_speed_mps: Annotated[float, msgspec.Meta(gt=0, le=0.25)] | None = None
+    reconverge_rate_radps: Annotated[float, msgspec.Meta(gt=0, le=1.0)] | None = None
+    #: ... and reports "converged" (the scenario then runs) within this distance [m] and angle [rad] of it.
+    reconverge_tolerance_m: Annotated[float, msgspec.Meta(gt=0, le=0.05)] | None = None
+    reconverge_tolerance_rad: Annotated[float, msgspec.Meta(gt=0, le=0.2)] | None = None
 
     def __post_init__(self) -> None:
         for key in ("workspace_min_m", "workspace_max_m"):

@@ -23,7 +23,8 @@ def _make(bus: ZenohBus, cfg: ServiceConfig, args: argparse.Namespace) -> OdsNod
     if not cfg.scenario:
         raise ValueError("no scenario: pass --scenario NAME|PATH or set `scenario` in the config file")
     # the sensors' backends decide who applies the scripted pushes: the ODS must run the sensors' plan
-    overrides = Overrides(sensor_backend=dict(args.sensor_backend or ()))
+    # a recorded run (`up --record`) refuses start/resume without a live recorder: part of how the plan is run
+    overrides = Overrides(sensor_backend=dict(args.sensor_backend or ()), require_recorder=bool(args.require_recorder))
     plan = load_plan(cfg.scenario, cfg.lab, overrides)
     node = OdsNode(bus, Keys(cfg.key_prefix), plan.ods, loader=lambda name: load_plan(name, cfg.lab, overrides))
     node.autostart = bool(args.start)
@@ -35,6 +36,9 @@ def _extra(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sensor-backend", action="append", type=sensor_backend_arg, metavar="ID=KIND",
                    help="a sensor runs another backend than the scenario's (as its `ftsensor --backend`, "
                         "`--can-emulator` = can_emulator): the ODS then knows who feels the scripted pushes")
+    p.add_argument("--require-recorder", action="store_true",
+                   help="the run is recorded: refuse start/resume while no recorder is alive, pause when it is lost "
+                        "(`orbitemu up --record` passes it, unless --allow-unrecorded)")
 
 
 def main(argv: list[str] | None = None) -> int:
