@@ -19,6 +19,7 @@ from services.controller.core import ControllerCore, ControlOutput, Target, make
 from services.controller.ur10e import Ur10eModel, build_ur10e
 from services.core.frames import pose_mul, pose_of_se3, quat_of_rotation
 from services.core.ik import IKSolver
+from services.estop_latch import newest, serve_estop_latch
 from services.interfaces.convert import gains_changes, gains_msg, pose_msg, pose_se3, twist_msg, vec
 from services.interfaces.keys import Keys
 from services.interfaces.messages import (
@@ -124,6 +125,8 @@ class ControllerNode(Node):
         q0 = initial_joints(self.model, base_T_tcp0, seed) if plan.start_at_target else seed
         self.backend: RobotBackend = backend_factory(self.model, q0)
         self._estop = bus.latest(keys.estop, EStop)
+        self._recalled_estop: EStop | None = None  # the lab's e-stop as the peers knew it at start (`recall_estop`)
+        serve_estop_latch(bus, keys, "controller", robot_id, self.last_estop)
         self._pub_state = bus.publisher(keys.robot_state(robot_id))
         self._pub_target = bus.publisher(keys.robot_target(robot_id))
         bus.queryable(keys.robot_gains(robot_id), GainsRequest, self.gains_query)
@@ -199,6 +202,22 @@ class ControllerNode(Node):
         self.unassigned = False
         self._configure(cp)
         return ""
+
+    # ---- the lab's e-stop latch (services.estop_latch) ---------------------------------------------------------
+    def last_estop(self) -> EStop | None:
+        """The newest e-stop message this controller knows of (what it answers a late joiner)."""
+        rec = self._estop.get()
+        return newest(rec.msg if rec is not None else None, self._recalled_estop)
+
+    def recall_estop(self, msg: EStop | None) -> None:
+        """Start latched if the lab's e-stop is engaged (`msg`: the peers' newest e-stop message, before the loop
+        runs): a controller (re)started during an e-stop never tracks; only a release moves it on."""
+        if msg is None:
+            return
+        self._recalled_estop = msg
+        if msg.engaged and not self._estop_engaged:
+            self._estop_engaged = True
+            log.warning("e-stop engaged (recalled at start)", extra={"source": msg.source, "reason": msg.reason})
 
     # ---- gains queryable ---------------------------------------------------------------------------------------
     def gains_query(self, req: GainsRequest) -> GainsReply:

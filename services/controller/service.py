@@ -11,6 +11,7 @@ from services.controller.backends.base import RobotBackend
 from services.controller.backends.sim import SimRobot
 from services.controller.node import ControllerNode
 from services.controller.ur10e import Ur10eModel
+from services.estop_latch import recall_estop
 from services.interfaces.keys import Keys
 from services.plan import ControllerPlan, Overrides, load_plan
 from services.runtime.service import ServiceConfig, run_node_service
@@ -44,7 +45,10 @@ def _make(bus: ZenohBus, cfg: ServiceConfig, args: argparse.Namespace) -> Contro
         raise ValueError("no robot: pass --id ROBOT_ID or set `id` in the config file")
     overrides = Overrides(robot_backend={cfg.id: args.backend} if args.backend else {})
     plan = load_plan(cfg.scenario, cfg.lab, overrides).controller(cfg.id)
-    return ControllerNode(bus, Keys(cfg.key_prefix), plan, backend_factory(plan))
+    keys = Keys(cfg.key_prefix)
+    node = ControllerNode(bus, keys, plan, backend_factory(plan))
+    node.recall_estop(recall_estop(bus, keys))  # (re)started during an e-stop: come up latched, never track
+    return node
 
 
 def _extra(p: argparse.ArgumentParser) -> None:

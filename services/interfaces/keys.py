@@ -77,6 +77,12 @@ class Keys:
         """Latched emergency stop / release."""
         return f"{self.prefix}/estop"
 
+    @property
+    def estop_latched(self) -> str:
+        """Queryable: the newest e-stop / release a node has seen (late joiners recall the latch: ods, controller,
+        dashboard)."""
+        return f"{self.prefix}/estop/latched"
+
     def alive(self, service: str, ident: str) -> str:
         """Liveliness token of one running service."""
         return f"{self.prefix}/alive/{service}/{ident}"

@@ -232,6 +232,18 @@ class EStop(msgspec.Struct, frozen=True, gc=False):
     reason: str = ""
 
 
+class EStopLatchRequest(msgspec.Struct, frozen=True, gc=False):
+    """Query on `emu/estop/latched`: what is the newest e-stop message you have seen? (no fields)"""
+
+
+class EStopLatchReply(msgspec.Struct, frozen=True):
+    """Reply on `emu/estop/latched`: the newest `EStop` the answering node received (None: none yet)."""
+
+    service: str
+    id: str
+    last: EStop | None = None
+
+
 class ServiceStatus(msgspec.Struct, frozen=True, gc=False):
     """`emu/status/{service}/{id}`: a service's health, published at ~2 Hz.
 

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.estop_latch import newest, serve_estop_latch
 from services.interfaces.convert import pose_msg_xyzw
 from services.interfaces.keys import Keys
 from services.interfaces.messages import (
@@ -246,6 +247,8 @@ class OdsNode(Node):
         #: message) and will not start or resume: the robots hold, so a running scenario would go on without them.
         self._estop: Latest[EStop] = self.bus.latest(self.keys.estop, EStop)
         self.estop_engaged = False
+        self._recalled_estop: EStop | None = None  # the lab's e-stop as the peers knew it at start
+        serve_estop_latch(self.bus, self.keys, "ods", self.ident, self.last_estop)
         self._robot_states: dict[str, Latest[RobotState]] = {}
         self._resume_ns = 0
         self.reconvergences = 0
@@ -268,6 +271,21 @@ class OdsNode(Node):
                 # integrating the tick that takes it; negative if the clock was behind)
                 self.estop_freeze_lag_s = self.engine.time_s - (es.recv_ns - self._origin_ns) * 1e-9
             self._pause("e-stop")
+
+    def last_estop(self) -> EStop | None:
+        """The newest e-stop message the ODS knows of (what it answers a late joiner: services.estop_latch)."""
+        rec = self._estop.get()
+        return newest(rec.msg if rec is not None else None, self._recalled_estop)
+
+    def recall_estop(self, msg: EStop | None) -> None:
+        """Start latched if the lab's e-stop is engaged (`msg`: the peers' newest e-stop message, before the loop
+        runs): a restarted ODS refuses start/resume (and `--start` waits) until the release."""
+        if msg is None:
+            return
+        self._recalled_estop = msg
+        if msg.engaged and not self.estop_engaged:
+            self.estop_engaged = True
+            log.warning("e-stop engaged (recalled at start)", extra={"source": msg.source, "reason": msg.reason})
 
     def _refuse_run(self, cmd: str) -> str:
         """Why `cmd` (start / resume) may not run the scenario now ("" if it may)."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from services.estop_latch import recall_estop
 from services.interfaces.keys import Keys
 from services.ods.node import OdsNode
 from services.plan import SENSOR_BACKENDS, Overrides, load_plan
@@ -26,7 +27,9 @@ def _make(bus: ZenohBus, cfg: ServiceConfig, args: argparse.Namespace) -> OdsNod
     # a recorded run (`up --record`) refuses start/resume without a live recorder: part of how the plan is run
     overrides = Overrides(sensor_backend=dict(args.sensor_backend or ()), require_recorder=bool(args.require_recorder))
     plan = load_plan(cfg.scenario, cfg.lab, overrides)
-    node = OdsNode(bus, Keys(cfg.key_prefix), plan.ods, loader=lambda name: load_plan(name, cfg.lab, overrides))
+    keys = Keys(cfg.key_prefix)
+    node = OdsNode(bus, keys, plan.ods, loader=lambda name: load_plan(name, cfg.lab, overrides))
+    node.recall_estop(recall_estop(bus, keys))  # restarted during an e-stop: no start/resume until the release
     node.autostart = bool(args.start)
     return node
 

@@ -255,9 +255,11 @@ class ZenohBus:
                 query.drop()
         return served
 
-    def query(self, key: str, req: msgspec.Struct, reply_type: type[T], timeout_s: float = 1.0) -> list[T]:
-        """Send a query and collect the decoded OK replies (errors raise `QueryError`)."""
-        return query(self.session, key, req, reply_type, timeout_s)
+    def query(self, key: str, req: msgspec.Struct, reply_type: type[T], timeout_s: float = 1.0,
+              every_peer: bool = False) -> list[T]:
+        """Send a query and collect the decoded OK replies (errors raise `QueryError`). `every_peer`: ask every
+        queryable on `key` in the other processes (not this session's own, which its loop has not served yet)."""
+        return query(self.session, key, req, reply_type, timeout_s, every_peer)
 
     def close(self) -> None:
         """Undeclare everything and close the session (always do this: an open session hangs exit)."""
@@ -273,11 +275,16 @@ class QueryError(RuntimeError):
     """A queryable answered with an error, or nobody answered in time."""
 
 
-def query(session: zenoh.Session, key: str, req: msgspec.Struct, reply_type: type[T], timeout_s: float) -> list[T]:
-    """One Zenoh get with a typed request; returns typed replies or raises `QueryError`."""
+def query(session: zenoh.Session, key: str, req: msgspec.Struct, reply_type: type[T], timeout_s: float,
+          every_peer: bool = False) -> list[T]:
+    """One Zenoh get with a typed request; returns typed replies or raises `QueryError`. `every_peer`: every
+    remote queryable answers (target ALL, remote only) instead of the best matching one."""
     out: list[T] = []
     errors: list[str] = []
-    for r in session.get(key, payload=codec.encode(req), timeout=timeout_s):
+    extra: dict[str, Any] = (
+        {"target": zenoh.QueryTarget.ALL, "allowed_destination": zenoh.Locality.REMOTE} if every_peer else {}
+    )
+    for r in session.get(key, payload=codec.encode(req), timeout=timeout_s, **extra):
         if r.ok is not None:
             out.append(codec.decode(r.ok.payload.to_bytes(), reply_type))
         elif r.err is not None:

@@ -1,0 +1,53 @@
+"""The lab's e-stop as a latched state a late joiner can recall.
+
+What and why: `emu/estop` is a plain publication (the dashboard re-publishes a latched e-stop every 0.5 s; `orbitemu
+ctl estop` sends it three times and exits). A controller or ODS (re)started while the e-stop is engaged would
+otherwise track — or start a scenario — until the next re-publish, or for ever after a `ctl estop`. So every node that
+follows the e-stop (ODS, controllers, dashboard) answers `emu/estop/latched` with the newest `EStop` it received,
+and a starting service asks before its loop runs (`recall_estop`): the newest answer by time stamp decides (a peer
+that missed a release answers with the older engage; the release is newer). No answer (nobody up yet): nothing is
+known, the live subscription decides from then on.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+
+from services.interfaces.keys import Keys
+from services.interfaces.messages import EStop, EStopLatchReply, EStopLatchRequest
+from services.runtime.bus import Bus
+from services.runtime.zenoh_bus import QueryError, ZenohBus
+
+log = logging.getLogger("orbitemu.estop")
+
+#: How long a starting service waits for the peers' answers [s] (they answer within one loop tick when alive).
+RECALL_TIMEOUT_S = 1.0
+
+
+def newest(*msgs: EStop | None) -> EStop | None:
+    """The newest e-stop message by its time stamp (None if none)."""
+    have = [m for m in msgs if m is not None]
+    return max(have, key=lambda m: m.timestamp.to_ns()) if have else None
+
+
+def serve_estop_latch(bus: Bus, keys: Keys, service: str, ident: str, last: Callable[[], EStop | None]) -> None:
+    """Answer `emu/estop/latched` with `last()`, the newest e-stop message this node received."""
+    bus.queryable(keys.estop_latched, EStopLatchRequest,
+                  lambda _req: EStopLatchReply(service=service, id=ident, last=last()))
+
+
+def recall_estop(bus: ZenohBus, keys: Keys, timeout_s: float = RECALL_TIMEOUT_S) -> EStop | None:
+    """Ask the running nodes for the e-stop they last saw; the newest answer (None: no node answered, or none has
+    seen an e-stop message)."""
+    try:
+        replies = bus.query(keys.estop_latched, EStopLatchRequest(), EStopLatchReply, timeout_s, every_peer=True)
+    except QueryError as err:
+        log.info("no peer knows an e-stop state yet", extra={"why": str(err)})
+        return None
+    found = newest(*(r.last for r in replies))
+    if found is not None and found.engaged:
+        log.warning("the lab's e-stop is engaged: starting latched",
+                    extra={"source": found.source, "reason": found.reason,
+                           "told_by": [f"{r.service}/{r.id}" for r in replies if r.last is not None]})
+    return found
