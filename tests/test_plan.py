@@ -127,6 +127,34 @@ def test_defaults_come_from_the_cores() -> None:
     assert load_plan("collision").sensor("ft_1").contact.params.max_substep_s == 0.0005
 
 
+def test_estop_fields_reach_the_block_plans(tmp_path: Path) -> None:
+    """The re-convergence bounds: absent = `ControllerParams`' default, written = the file's value, both in
+    `ControllerPlan.control`; a recorded run (`Overrides.require_recorder`) reaches `OdsPlan`; the lockstep
+    catch-up cap follows `[contact] pose_source` with two sensed satellites."""
+    from services.controller.core import ControllerParams
+    from services.interfaces.scenario import SCENARIO_DIR
+
+    d = ControllerParams()
+    cp = load_plan("collision").controller("robot_1").control
+    assert (cp.reconverge_speed_mps, cp.reconverge_rate_radps, cp.reconverge_tolerance_m,
+            cp.reconverge_tolerance_rad) == (d.reconverge_speed_mps, d.reconverge_rate_radps,
+                                            d.reconverge_tolerance_m, d.reconverge_tolerance_rad)
+    text = (SCENARIO_DIR / "collision.toml").read_text()
+    head = '[[robot]]\nid = "robot_1"\nbackend = "sim"\n'
+    assert head in text
+    text = text.replace(head, head + "[robot.safety]\nreconverge_speed_mps = 0.05\nreconverge_tolerance_m = 0.002\n")
+    path = tmp_path / "collision_fast_reconverge.toml"
+    path.write_text(text)
+    plan = load_plan(path)
+    c1, c2 = plan.controller("robot_1").control, plan.controller("robot_2").control
+    assert (c1.reconverge_speed_mps, c1.reconverge_tolerance_m) == (0.05, 0.002)
+    assert c1.reconverge_rate_radps == d.reconverge_rate_radps
+    assert c2.reconverge_speed_mps == d.reconverge_speed_mps
+    assert not plan.ods.require_recorder
+    assert load_plan("collision", overrides=Overrides(require_recorder=True)).ods.require_recorder
+    assert load_plan("collision").ods.lockstep_contact == (plan.sensors["ft_1"].contact.pose_source == "ods")
+
+
 def test_scenario_version_changes_with_content(tmp_path: Path) -> None:
     """The content hash identifies what a service runs: same file → same hash, another push → another hash."""
     a = load_plan(write_scenario(tmp_path, "sim")).scenario
