@@ -25,7 +25,7 @@ import zenoh
 from services.interfaces import codec
 from services.interfaces.keys import Keys
 from services.interfaces.messages import OdsControlReply, OdsControlRequest
-from services.runtime.zenoh_bus import ZenohOptions, make_config, query
+from services.runtime.zenoh_bus import QueryError, ZenohOptions, make_config, query
 
 ROOT = Path(__file__).resolve().parents[1]
 T = TypeVar("T", bound=msgspec.Struct)
@@ -110,10 +110,18 @@ class ZenohTap:
         return query(self.session, self.keys.ods_control, OdsControlRequest(command=command), OdsControlReply,
                      timeout_s)[0]
 
-    def start(self, timeout_s: float = 15.0) -> OdsControlReply:
+    def start(self, timeout_s: float = 30.0) -> OdsControlReply:
         """Start the scenario, retrying while the ODS does not yet see every peer's token (its own liveliness
-        view can lag ours by a few ms)."""
-        return wait_until(lambda: (r := self.ods("start")).ok and r, timeout_s, "the ODS to accept start")  # type: ignore
+        view can lag ours by a few ms) or its reply does not come within a query's timeout (a loaded machine: a
+        start that did run answers the retry "already running", ok)."""
+        def once() -> OdsControlReply | None:
+            try:
+                r = self.ods("start", timeout_s=5.0)
+            except QueryError:
+                return None
+            return r if r.ok else None
+
+        return wait_until(once, timeout_s, "the ODS to accept start")  # type: ignore[return-value]
 
     def query(self, key: str, req: msgspec.Struct, reply_type: type[T], timeout_s: float = 2.0) -> T:
         """One typed query."""
