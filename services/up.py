@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import ctypes
+import ctypes.util
 import logging
 import os
 import signal
@@ -23,6 +25,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
@@ -104,6 +107,28 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+#: prctl(2) option: the signal the kernel sends a process when its parent (the thread that forked it) dies.
+PR_SET_PDEATHSIG = 1
+_LIBC: ctypes.CDLL | None = None
+
+
+def die_with_parent(parent_pid: int, sig: int = signal.SIGTERM) -> Callable[[], None]:
+    """A `preexec_fn` making the child get `sig` when the supervisor dies, however it dies (SIGKILL included): a
+    service never runs on unsupervised. SIGTERM, so that it stops cleanly — a controller holds its robot, the
+    recorder finishes its file. The parent may die between the fork and the prctl: then the child exits at once.
+    libc is loaded here, before the fork (nothing is loaded in the child)."""
+    global _LIBC
+    if _LIBC is None:
+        _LIBC = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+    libc = _LIBC
+
+    def preexec() -> None:
+        if libc.prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0) != 0 or os.getppid() != parent_pid:
+            os._exit(70)
+
+    return preexec
+
+
 @dataclass
 class Child:
     """One supervised service process."""
@@ -147,11 +172,14 @@ class Supervisor:
 
     @staticmethod
     def overrides(args: argparse.Namespace) -> Overrides:
-        """`--can-emulator`: every `can` sensor of the scenario talks CAN to the in-process device emulator."""
+        """`--can-emulator`: every `can` sensor of the scenario talks CAN to the in-process device emulator;
+        `--record` (unless `--allow-unrecorded`): the run needs a live recorder (`Overrides.require_recorder`)."""
+        recorded = bool(getattr(args, "record", "")) and not getattr(args, "allow_unrecorded", False)
         if not getattr(args, "can_emulator", False):
-            return Overrides()
+            return Overrides(require_recorder=recorded)
         plan = load_plan(args.scenario, args.lab)
-        return Overrides(sensor_backend={s: "can_emulator" for s, sp in plan.sensors.items() if sp.backend == "can"})
+        return Overrides(sensor_backend={s: "can_emulator" for s, sp in plan.sensors.items() if sp.backend == "can"},
+                         require_recorder=recorded)
 
     # ---- children -----------------------------------------------------------------------------------------
     def _argv(self, command: str, *extra: str) -> list[str]:
@@ -175,6 +203,8 @@ class Supervisor:
         for service, ident in self.run_plan.children():
             if service == "ods":
                 extra = [a for s in emulated for a in ("--sensor-backend", f"{s}=can_emulator")]
+                if self.run_plan.ods.require_recorder:
+                    extra.append("--require-recorder")
                 kids.append(Child("ods", "ods", "ods", self._argv("ods", *extra)))
             elif service == "controller":
                 kids.append(Child(f"controller/{ident}", "controller", ident, self._argv("controller", "--id", ident)))
@@ -196,6 +226,7 @@ class Supervisor:
         child.proc = subprocess.Popen(
             child.argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
             start_new_session=True, cwd=str(Path(__file__).resolve().parents[1]),
+            preexec_fn=die_with_parent(os.getpid()),
         )
         sink = None
         if self.log_dir is not None:
@@ -359,6 +390,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dashboard-port", type=int, default=8080, help="dashboard port on 127.0.0.1 (default 8080)")
     p.add_argument("--record", default="", metavar="FILE.mcap", help="also run the recorder into this file")
     p.add_argument("--overwrite", action="store_true", help="let --record replace an existing file")
+    p.add_argument("--allow-unrecorded", action="store_true",
+                   help="with --record: the scenario may start, run and resume without a live recorder (by "
+                        "default the ODS refuses and pauses when the recorder is gone)")
     p.add_argument("--lab", default="", help="lab calibration (default: the scenario's)")
     p.add_argument("--key-prefix", default="emu", help="Zenoh key prefix")
     p.add_argument("--log-level", default="info", help="log level of every service")

@@ -19,6 +19,7 @@ from services.controller.core import ControllerCore, ControlOutput, Target, make
 from services.controller.ur10e import Ur10eModel, build_ur10e
 from services.core.frames import pose_mul, pose_of_se3, quat_of_rotation
 from services.core.ik import IKSolver
+from services.estop_latch import newest, serve_estop_latch
 from services.interfaces.convert import gains_changes, gains_msg, pose_msg, pose_se3, twist_msg, vec
 from services.interfaces.keys import Keys
 from services.interfaces.messages import (
@@ -55,6 +56,8 @@ STAMP_AHEAD_TOLERANCE_S = 0.05
 STAMP_BEHIND_TOLERANCE_S = 10.0
 #: The liveliness identity of the only publisher of satellite states.
 ODS_PEER = ("ods", "ods")
+#: Run state of the ODS while a resume waits for the robots: move onto the paused pose at the bounded speed.
+RESUMING_RUN_STATE = "resuming"
 
 
 def solver_for(plan: ControllerPlan, model: Ur10eModel) -> IKSolver:
@@ -131,6 +134,8 @@ class ControllerNode(Node):
         q0 = initial_joints(self.model, base_T_tcp0, seed) if plan.start_at_target else seed
         self.backend: RobotBackend = backend_factory(self.model, q0)
         self._estop = bus.latest(keys.estop, EStop)
+        self._recalled_estop: EStop | None = None  # the lab's e-stop as the peers knew it at start (`recall_estop`)
+        serve_estop_latch(bus, keys, "controller", robot_id, self.last_estop)
         self._pub_state = bus.publisher(keys.robot_state(robot_id))
         self._pub_target = bus.publisher(keys.robot_target(robot_id))
         bus.queryable(keys.robot_gains(robot_id), GainsRequest, self.gains_query,
@@ -212,6 +217,22 @@ class ControllerNode(Node):
         self._configure(cp)
         return ""
 
+    # ---- the lab's e-stop latch (services.estop_latch) ---------------------------------------------------------
+    def last_estop(self) -> EStop | None:
+        """The newest e-stop message this controller knows of (what it answers a late joiner)."""
+        rec = self._estop.get()
+        return newest(rec.msg if rec is not None else None, self._recalled_estop)
+
+    def recall_estop(self, msg: EStop | None) -> None:
+        """Start latched if the lab's e-stop is engaged (`msg`: the peers' newest e-stop message, before the loop
+        runs): a controller (re)started during an e-stop never tracks; only a release moves it on."""
+        if msg is None:
+            return
+        self._recalled_estop = msg
+        if msg.engaged and not self._estop_engaged:
+            self._estop_engaged = True
+            log.warning("e-stop engaged (recalled at start)", extra={"source": msg.source, "reason": msg.reason})
+
     # ---- gains queryable ---------------------------------------------------------------------------------------
     def gains_query(self, req: GainsRequest) -> GainsReply:
         """get / set P, D (translation, rotation), error scale, iterations; replies with the gains in force."""
@@ -290,18 +311,20 @@ class ControllerNode(Node):
         rec = self._sat_state.get() if not self.unassigned else None
         target = None
         hold = ""
+        converge = False
         if rec is not None:
             st = rec.msg
             target = self._target(st, rec.recv_ns)
             fresh = (now_ns - rec.recv_ns) * 1e-9 <= self.plan.control.stale_timeout_s
             if st.run_state in HOLD_RUN_STATES and fresh:  # a stale state says nothing: the core reports stale
                 hold = "paused"
+            converge = st.run_state == RESUMING_RUN_STATE
             ws = st.wrench_stamp.to_ns() if st.wrench_stamp is not None else -1
             if ws != self._last_wrench_stamp and ws > 0:
                 self._last_wrench_stamp = ws
                 self.latency_s = now_s - ws * 1e-9
         out = self.core.update(now_s, meas.q, target, self._estop_engaged, meas.protective_stop, hold=hold,
-                               dq_measured=meas.dq)
+                               dq_measured=meas.dq, converge=converge)
         self.last_output = out
         # The robot's servo consumes one set-point per nominal cycle (UR: RTDE at 500 Hz on the robot's clock);
         # a late tick means the servo kept following the previous set-point for the extra time.

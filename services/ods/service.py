@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from services.estop_latch import recall_estop
 from services.interfaces.keys import Keys
 from services.ods.node import OdsNode
 from services.plan import SENSOR_BACKENDS, Overrides, load_plan
@@ -24,11 +25,14 @@ def _make(bus: ZenohBus, cfg: ServiceConfig, args: argparse.Namespace) -> OdsNod
     if not cfg.scenario:
         raise ValueError("no scenario: pass --scenario NAME|PATH or set `scenario` in the config file")
     # the sensors' backends decide who applies the scripted pushes: the ODS must run the sensors' plan
-    overrides = Overrides(sensor_backend=dict(args.sensor_backend or ()))
+    # a recorded run (`up --record`) refuses start/resume without a live recorder: part of how the plan is run
+    overrides = Overrides(sensor_backend=dict(args.sensor_backend or ()), require_recorder=bool(args.require_recorder))
     plan = load_plan(cfg.scenario, cfg.lab, overrides)
     # loads and reloads: only the allowed folders (config `[options] scenario_dirs`) and this file, off the loop
     loader = ScenarioLoader.for_service(cfg.scenario, cfg.options, cfg.lab, overrides)
-    node = OdsNode(bus, Keys(cfg.key_prefix), plan.ods, loader=loader)
+    keys = Keys(cfg.key_prefix)
+    node = OdsNode(bus, keys, plan.ods, loader=loader)
+    node.recall_estop(recall_estop(bus, keys))  # restarted during an e-stop: no start/resume until the release
     node.autostart = bool(args.start)
     return node
 
@@ -38,6 +42,9 @@ def _extra(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sensor-backend", action="append", type=sensor_backend_arg, metavar="ID=KIND",
                    help="a sensor runs another backend than the scenario's (as its `ftsensor --backend`, "
                         "`--can-emulator` = can_emulator): the ODS then knows who feels the scripted pushes")
+    p.add_argument("--require-recorder", action="store_true",
+                   help="the run is recorded: refuse start/resume while no recorder is alive, pause when it is lost "
+                        "(`orbitemu up --record` passes it, unless --allow-unrecorded)")
 
 
 def main(argv: list[str] | None = None) -> int:
