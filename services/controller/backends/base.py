@@ -18,6 +18,9 @@ class RobotMeasurement:
             if the backend has no force measurement.
         protective_stop: True while the robot is in a (latched) protective stop.
         message: why it stopped, or "" (human-readable).
+        robot_mode: the robot's own mode by name, "normal" when it accepts set-points; anything else (e.g.
+            "protective_stop", "robot_emergency_stop", "reduced", "connection_lost") makes the controller hold
+            until the operator's release (a real arm's backend reads it every cycle).
     """
 
     q: np.ndarray
@@ -25,6 +28,7 @@ class RobotMeasurement:
     tcp_force: np.ndarray | None
     protective_stop: bool
     message: str = ""
+    robot_mode: str = "normal"
 
 
 class RobotBackend(ABC):
