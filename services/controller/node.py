@@ -7,12 +7,20 @@ carried along for the latency feed-forward in `ControllerCore`.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 
 import numpy as np
 import pinocchio as pin
 
-from services.controller.backends.base import RobotBackend
+from services.controller.approach import (
+    AT_START_POSITION_M,
+    AT_START_ROTATION_RAD,
+    ApproachPlan,
+    plan_approach,
+    pose_error,
+)
+from services.controller.backends.base import RobotBackend, RobotMeasurement
 from services.controller.core import ControllerCore, ControllerParams, Target
 from services.controller.ur10e import Ur10eModel, build_ur10e
 from services.core.frames import pose_mul, pose_of_se3, quat_of_rotation
@@ -23,6 +31,8 @@ from services.interfaces.convert import pose_msg, pose_se3, twist_msg, vec
 from services.interfaces.keys import Keys
 from services.interfaces.lab import Lab
 from services.interfaces.messages import (
+    ApproachReply,
+    ApproachRequest,
     EStop,
     Gains,
     GainsReply,
@@ -177,6 +187,8 @@ class ControllerNode(Node):
         self._pub_state = bus.publisher(keys.robot_state(robot_id))
         self._pub_target = bus.publisher(keys.robot_target(robot_id))
         bus.queryable(keys.robot_gains(robot_id), GainsRequest, self.gains_query)
+        bus.queryable(keys.robot_approach(robot_id), ApproachRequest, self.approach_query)
+        self._init_safe_start(q0)
         self.cycle = 0
         self.overruns = 0
         self._last_ns: int | None = None
@@ -242,7 +254,10 @@ class ControllerNode(Node):
                 self.core.release_estop()
                 log.info("e-stop released", extra={"source": es.msg.source})
             self._estop_engaged = es.msg.engaged
+            if not es.msg.engaged:
+                self._operator_release()
         meas = self.backend.read()
+        robot_hold = self._robot_mode_update(meas)
         rec = self._sat_state.get()
         target = None
         hold = ""
@@ -256,11 +271,18 @@ class ControllerNode(Node):
             if ws != self._last_wrench_stamp and ws > 0:
                 self._last_wrench_stamp = ws
                 self.latency_s = now_s - ws * 1e-9
-        out = self.core.update(now_s, meas.q, target, self._estop_engaged, meas.protective_stop, hold=hold)
+        gate = "" if robot_hold else self._start_gate(now_s, meas.q, target, rec)
+        out = self.core.update(now_s, meas.q, target, self._estop_engaged,
+                               meas.protective_stop or robot_hold or gate == "approaching",
+                               hold=hold or ("approach_required" if gate == "approach_required" else ""))
+        out = self._safe_start_output(now_s, out, robot_hold, gate)
         self.last_output = out
         # The robot's servo consumes one set-point per nominal cycle (UR: RTDE at 500 Hz on the robot's clock);
         # a late tick means the servo kept following the previous set-point for the extra time.
-        self.backend.send(out.q_cmd, out.dq_cmd, self.cycle_s)
+        if robot_hold:
+            self.backend.hold()  # a robot not in normal mode gets no set-points (servoStop once)
+        else:
+            self.backend.send(out.q_cmd, out.dq_cmd, self.cycle_s)
         # A simulated robot follows the wall clock: a late tick leaves it on the old set-point for the extra time,
         # an early one (event-driven ticks jitter around the grid) is paid back by the next late one.
         self._servo_backlog_s = max(self._servo_backlog_s + period - self.cycle_s, -self.cycle_s)
@@ -306,6 +328,8 @@ class ControllerNode(Node):
                 target_stamp=st.timestamp if st is not None else None,
                 latency_s=self.latency_s,
                 backend=type(self.backend).__name__,
+                robot_mode=self.robot_mode,
+                approach_progress=self._approach_progress(),
             )
         )
         tracked = out.target_tracked  # type: ignore[attr-defined]
@@ -333,7 +357,144 @@ class ControllerNode(Node):
         if out is not None:
             details["position_error_mm"] = round(float(out.position_error_m) * 1e3, 3)
             details["safety_limit_stop"] = bool(out.safety_limit_stop)
+        details["robot_mode"] = self.robot_mode
+        details["robot_fault"] = self._robot_fault
+        details["approach"] = self._approach_state
         return self._mode, self._reason, details
+
+    # ---- robot modes and the safe start (issue 16; docs/controller.md) -------------------------------------------
+    def _init_safe_start(self, q0: np.ndarray) -> None:
+        """A real arm (backend `requires_approach`) tracks only once it is at its start pose; it gets there only by
+        the operator's approach command. Any robot mode but normal latches a hold until the operator's release."""
+        self.robot_mode = "normal"
+        self._robot_fault = ""
+        self._needs_approach = bool(getattr(self.backend, "requires_approach", False))
+        self._at_start = not self._needs_approach
+        self._approach_state = "required" if self._needs_approach else "idle"
+        self._approach_plan: ApproachPlan | None = None
+        self._approach_t0: float | None = None
+        self._approach_elapsed = 0.0
+        self._last_q = np.array(q0, float)
+
+    def _robot_mode_update(self, meas: RobotMeasurement) -> bool:
+        """Latch the first abnormal robot mode (held until `_operator_release`); True while latched."""
+        self.robot_mode = meas.robot_mode
+        self._last_q = np.asarray(meas.q, float)
+        if meas.robot_mode != "normal" and not self._robot_fault:
+            self._robot_fault = meas.robot_mode
+            log.warning("robot mode %s: holding until the operator's release", meas.robot_mode,
+                        extra={"robot": self.ident, "detail": meas.message})
+            if self._approach_state == "approaching":
+                self._abort_approach(f"robot mode {meas.robot_mode}")
+        return bool(self._robot_fault)
+
+    def _operator_release(self) -> None:
+        """The operator's release (`orbitemu ctl release`, the dashboard): clears a latched robot mode once the robot
+        itself is normal again (its control script restarted); tracking resumes with the scenario (ODS resume)."""
+        if not self._robot_fault:
+            return
+        recover = getattr(self.backend, "recover", None)
+        ok, why = recover() if recover is not None else (self.robot_mode == "normal", self.robot_mode)
+        if ok:
+            log.info("robot released", extra={"robot": self.ident, "was": self._robot_fault})
+            self._robot_fault = ""
+        else:
+            log.warning("release refused: robot is %s", why, extra={"robot": self.ident, "latched": self._robot_fault})
+
+    def _start_gate(self, now_s: float, q: np.ndarray, target: Target | None, rec: object) -> str:
+        """"approaching" while an approach runs, "approach_required" while a real arm is away from its start pose,
+        "" otherwise."""
+        if self._approach_state == "approaching":
+            if self._estop_engaged:
+                self._abort_approach("e-stop")
+            else:
+                return "approaching"
+        if not self._needs_approach or target is None or rec is None:
+            return ""
+        st = rec.msg  # type: ignore[attr-defined]
+        if st.run_state == "loaded" or not self._at_start:
+            ep, er = pose_error(self.model, q, target.base_T_tcp)
+            self._at_start = ep <= AT_START_POSITION_M and er <= AT_START_ROTATION_RAD
+        if self._at_start:
+            if self._approach_state != "done":
+                self._approach_state = "idle"
+            return ""
+        if self._approach_state not in ("aborted",):
+            self._approach_state = "required"
+        return "approach_required"
+
+    def _safe_start_output(self, now_s: float, out: object, robot_hold: bool, gate: str) -> object:
+        """The control output with the robot mode reported by name, or the approach's set-point."""
+        if robot_hold:
+            return dataclasses.replace(out, mode="holding", hold_reason="robot_mode",  # type: ignore[type-var]
+                                       message=f"robot {self._robot_fault}: holds until the operator's release")
+        if gate != "approaching" or self._approach_plan is None or out.hold_reason == "estop":  # type: ignore
+            if gate == "approach_required":
+                return dataclasses.replace(out, hold_reason="approach_required",  # type: ignore[type-var]
+                                           message="away from the start pose: approach on operator command")
+            return out
+        if self._approach_t0 is None:
+            self._approach_t0 = now_s
+        self._approach_elapsed = now_s - self._approach_t0
+        q_set, dq_set = self._approach_plan.at(self._approach_elapsed)
+        if self._approach_elapsed >= self._approach_plan.duration_s:
+            self._approach_state = "done"
+            log.info("approach done", extra={"robot": self.ident, "duration_s": self._approach_plan.duration_s})
+        return dataclasses.replace(out, q_cmd=q_set, dq_cmd=dq_set, mode="holding",  # type: ignore[type-var]
+                                   hold_reason="approaching", message="approaching the start pose")
+
+    def _abort_approach(self, why: str) -> None:
+        self._approach_state, self._approach_plan = "aborted", None
+        self.backend.hold()
+        log.warning("approach aborted: %s", why, extra={"robot": self.ident})
+
+    def _approach_progress(self) -> float:
+        plan = self._approach_plan
+        if self._approach_state != "approaching" or plan is None:
+            return -1.0
+        return plan.progress(self._approach_elapsed)
+
+    def _approach_reply(self, ok: bool, message: str = "") -> ApproachReply:
+        plan = self._approach_plan
+        return ApproachReply(ok=ok, state=self._approach_state, message=message,
+                             progress=max(0.0, self._approach_progress()) if plan else 0.0,
+                             duration_s=plan.duration_s if plan else 0.0, distance_m=plan.distance_m if plan else 0.0)
+
+    def approach_query(self, req: ApproachRequest) -> ApproachReply:
+        """start / abort / status of the approach to the start pose (operator command; docs/controller.md)."""
+        if req.op == "status":
+            return self._approach_reply(True)
+        if req.op == "abort":
+            if self._approach_state != "approaching":
+                return self._approach_reply(True, "no approach running")
+            self._abort_approach("operator")
+            return self._approach_reply(True, "aborted")
+        if req.op != "start":
+            return self._approach_reply(False, "op must be status, start or abort")
+        if self._robot_fault or self._estop_engaged:
+            return self._approach_reply(False, f"refused: {self._robot_fault or 'e-stop'} (release first)")
+        if self._approach_state == "approaching":
+            return self._approach_reply(True, "already approaching")
+        rec = self._sat_state.get()
+        if rec is None or rec.msg.run_state != "loaded":
+            state = "no satellite state" if rec is None else f"the scenario is {rec.msg.run_state}"
+            return self._approach_reply(False, f"refused: approach only to a loaded scenario's start pose ({state})")
+        fraction = self.robot_cfg.approach_speed_fraction if req.speed_fraction is None else req.speed_fraction
+        sf = self.robot_cfg.safety
+        try:
+            if not 0.0 < float(fraction) <= 1.0:
+                raise ValueError(f"speed_fraction must be in (0, 1], got {fraction}")
+            goal = self._target(rec.msg).base_T_tcp
+            q_to = initial_joints(self.model, goal, self._last_q)
+            plan = plan_approach(self.model, self._last_q, q_to, float(fraction), sf.workspace_min_m,
+                                 sf.workspace_max_m)
+        except ValueError as err:
+            return self._approach_reply(False, str(err))
+        self._approach_plan, self._approach_t0, self._approach_elapsed = plan, None, 0.0
+        self._approach_state = "approaching"
+        log.info("approach started", extra={"robot": self.ident, "duration_s": round(plan.duration_s, 3),
+                                            "distance_m": round(plan.distance_m, 4), "speed_fraction": fraction})
+        return self._approach_reply(True, f"approaching: {plan.distance_m * 1e3:.0f} mm in {plan.duration_s:.1f} s")
 
     def close(self) -> None:
         """Hold the robot and release the backend."""

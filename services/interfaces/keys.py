@@ -55,6 +55,10 @@ class Keys:
         """Queryable: get/set VFDM gains (controller)."""
         return f"{self.prefix}/robot/{robot}/gains"
 
+    def robot_approach(self, robot: str) -> str:
+        """Queryable: start / abort / status of the operator-commanded approach to the start pose (controller)."""
+        return f"{self.prefix}/robot/{robot}/approach"
+
     def ft_raw(self, sensor: str) -> str:
         """Raw wrench in the sensor frame (ftsensor)."""
         return f"{self.prefix}/ft/{sensor}/raw"

@@ -204,6 +204,11 @@ class RobotState(msgspec.Struct, frozen=True, gc=False):
     target_stamp: Time | None = None
     latency_s: float = 0.0
     backend: str = "sim"
+    #: the robot's own mode by name ("normal"; "protective_stop", "robot_emergency_stop", "reduced",
+    #: "connection_lost", ... for a real arm): anything else holds the controller (hold_reason "robot_mode")
+    robot_mode: str = "normal"
+    #: progress of an operator-commanded approach to the start pose, 0–1 (-1: none running)
+    approach_progress: float = -1.0
 
 
 class RobotTarget(msgspec.Struct, frozen=True, gc=False):
@@ -357,6 +362,32 @@ class SensorCommandReply(msgspec.Struct, frozen=True, gc=False):
     message: str = ""
     faulty: bool = False
     fault: str = ""
+
+
+APPROACH_OPS = ("status", "start", "abort")
+
+
+class ApproachRequest(msgspec.Struct, frozen=True, gc=False):
+    """`emu/robot/{robot}/approach` request: start the approach to the start pose (operator command), abort it, or
+    status. `speed_fraction` (0 < f ≤ 1) overrides the configured fraction of the joint speed limits."""
+
+    SCHEMA: ClassVar[str] = "orbitemu.ApproachRequest"
+
+    op: str = "status"
+    speed_fraction: float | None = None
+
+
+class ApproachReply(msgspec.Struct, frozen=True, gc=False):
+    """`emu/robot/{robot}/approach` reply: state "idle" | "required" | "approaching" | "done" | "aborted"."""
+
+    SCHEMA: ClassVar[str] = "orbitemu.ApproachReply"
+
+    ok: bool
+    state: str
+    message: str = ""
+    progress: float = 0.0
+    duration_s: float = 0.0
+    distance_m: float = 0.0
 
 
 #: Every published or exchanged message type, for schema export and tests that walk them all.

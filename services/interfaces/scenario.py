@@ -96,8 +96,13 @@ class Satellite(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     robot: str = ""
     sensor: str = ""
     push: list[Push] = msgspec.field(default_factory=list)
+    #: Where the initial pose comes from: "file" (position_m, orientation_xyzw above) or "robot_tcp" (the robot's
+    #: actual TCP mapped through the lab calibration into R, taken by the ODS at start; velocities from the file).
+    initial_pose: Literal["file", "robot_tcp"] = "file"
 
     def __post_init__(self) -> None:
+        if self.initial_pose == "robot_tcp" and not self.robot:
+            raise ValueError("initial_pose: \"robot_tcp\" needs the robot the satellite rides on (set `robot`)")
         try:
             check_id(self.id, "satellite id")
         except ValueError as e:
@@ -160,6 +165,8 @@ class Robot(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     gains: Gains = msgspec.field(default_factory=Gains)
     virtual_model: VirtualModel = msgspec.field(default_factory=VirtualModel)
     safety: Safety = msgspec.field(default_factory=Safety)
+    #: A real arm's approach to the start pose (operator command): this fraction of the joint speed limits.
+    approach_speed_fraction: Annotated[float, msgspec.Meta(gt=0, le=1)] = 0.1
 
     def __post_init__(self) -> None:
         try:
@@ -194,7 +201,7 @@ class Sensor(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """`[[sensor]]`: one F/T sensor between a robot flange and its mockup."""
 
     id: str
-    backend: Literal["sim", "can"] = "sim"
+    backend: Literal["sim", "can", "ur"] = "sim"
     rate_hz: Annotated[float, msgspec.Meta(gt=0, le=2000)] = 500.0
     sim: SensorSim = msgspec.field(default_factory=SensorSim)
     processing: SensorProcessing = msgspec.field(default_factory=SensorProcessing)
