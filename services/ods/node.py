@@ -13,6 +13,7 @@ loop like an operator's hand.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass
 
@@ -27,6 +28,7 @@ from services.interfaces.messages import (
     ContactWrench,
     OdsControlReply,
     OdsControlRequest,
+    RobotState,
     SatelliteState,
     Time,
     Twist,
@@ -35,8 +37,9 @@ from services.interfaces.messages import (
 )
 from services.interfaces.scenario import Scenario, load_scenario
 from services.ods.engine import OdsEngine, SatelliteSpec
+from services.ods.initial_pose import robot_tcp_satellites, take_initial_poses, tcp_pose_R
 from services.ods.wrench_input import ContactPackets, Push, PushSchedule, WrenchInput
-from services.runtime.bus import Bus, Inbox
+from services.runtime.bus import Bus, Inbox, Latest
 from services.runtime.service import Node, arrived_this_period
 
 log = logging.getLogger("orbitemu.ods")
@@ -91,6 +94,7 @@ class OdsNode(Node):
         self.bus, self.keys = bus, keys
         self.phase_s = phase_s
         self._inboxes: dict[str, Inbox[ContactWrench]] = {}
+        self._robot_states: dict[str, Latest[RobotState]] = {}
         self._pubs: dict[str, object] = {}
         self.pause_reason = ""
         #: Start by itself once every peer is alive (`orbitemu ods --start`).
@@ -130,6 +134,7 @@ class OdsNode(Node):
                 self._pubs[s.id] = self.bus.publisher(self.keys.sat_state(s.id))
             del i
         self._sat_index = {s.id: i for i, s in enumerate(scenario.satellite)}
+        self._load_robot_watch(scenario)
         self.run_state = "loaded"
         self.pause_reason = ""
         self._steps_done = 0
@@ -193,8 +198,15 @@ class OdsNode(Node):
             missing = self.missing_peers()
             if missing:
                 return self._reply(False, f"cannot {cmd}: not alive: {', '.join(missing)}")
+            holding = self.robot_holds(starting=cmd == "start")
+            if holding:
+                return self._reply(False, f"cannot {cmd}: {'; '.join(holding)}")
             if self.run_state == "stopped":
                 self._reset()
+            if cmd == "start" and self._steps_done == 0:
+                problems = self._take_initial_poses()
+                if problems:
+                    return self._reply(False, "cannot start: initial pose from the robot: " + "; ".join(problems))
             # scenario time continues from where it is: origin so that origin + steps·step = now
             self._origin_ns = now - self._steps_done * self.step_ns
             self.run_state, self.pause_reason = "running", ""
@@ -250,6 +262,10 @@ class OdsNode(Node):
             if missing and self.scenario.ods.pause_on_peer_loss:
                 self.lost_peer_events += 1
                 self._pause(f"lost {', '.join(missing)}")
+            elif self._watched_robots:
+                holding = self.robot_holds()
+                if holding:
+                    self._pause("; ".join(holding))
         for sat_id, inbox in self._inboxes.items():
             i = self._sat_index[sat_id]
             for rec in inbox.drain():
@@ -336,7 +352,10 @@ class OdsNode(Node):
         stamp = Time.from_ns(now_ns)
         time_s = self.engine.time_s
         forces, torques = self._applied_f.tolist(), self._applied_t.tolist()
+        mirrored = self._mirrored_poses(now_ns) if self._tcp_sats and self.run_state == "loaded" else {}
         for i, (sat_id, (p, v, q, w)) in enumerate(zip(self.engine.ids, self.engine.rows(), strict=True)):
+            if sat_id in mirrored:
+                p, q = mirrored[sat_id]
             msg = SatelliteState(
                 timestamp=stamp,
                 sat_id=sat_id,
@@ -349,6 +368,66 @@ class OdsNode(Node):
                 wrench_stamp=self._wrench_stamp[i],
             )
             self._pubs[sat_id].put(msg)  # type: ignore[attr-defined]
+
+    # ---- robots: their modes and their TCPs as initial poses (issue 16) ------------------------------------------
+    def _load_robot_watch(self, scenario: Scenario) -> None:
+        """Follow the robot states of the scenario's robots (their modes; their TCPs for `robot_tcp` satellites)."""
+        self._tcp_sats = robot_tcp_satellites(scenario)
+        # a simulated robot never leaves normal mode: only real arms (and robot_tcp satellites) are followed, so a
+        # sim run does not decode 500 Hz robot states it does not need
+        tcp_robots = {r for _, r in self._tcp_sats}
+        self._watched_robots = [s.robot for s in scenario.satellite if s.robot and (
+            s.robot in tcp_robots or scenario.robot_by_id(s.robot).backend != "sim")]
+        for robot in self._watched_robots:
+            if robot not in self._robot_states:
+                self._robot_states[robot] = self.bus.latest(self.keys.robot_state(robot), RobotState)
+        self._base_specs = satellite_specs(scenario)
+
+    def _robot_entry(self, robot: str, now_ns: int) -> tuple[RobotState, float] | None:
+        rec = self._robot_states[robot].get()
+        return None if rec is None else (rec.msg, (now_ns - rec.recv_ns) * 1e-9)
+
+    def robot_holds(self, starting: bool = False) -> list[str]:
+        """Robots that hold for a reason the scenario must not run through: a robot mode other than normal (a
+        protective stop, an e-stop, reduced mode, a lost RTDE link), and at start an arm away from its start pose."""
+        out = []
+        blocking = ("robot_mode", "approach_required", "approaching") if starting else ("robot_mode",)
+        now = self.bus.clock.now_ns()
+        for robot in self._watched_robots:
+            entry = self._robot_entry(robot, now)
+            if entry is None or entry[1] > 1.0:
+                continue  # no state: the liveliness check speaks for a missing controller
+            st = entry[0]
+            if st.hold_reason in blocking:
+                what = st.robot_mode if st.hold_reason == "robot_mode" else st.hold_reason.replace("_", " ")
+                out.append(f"robot {robot}: {what}")
+        return out
+
+    def _take_initial_poses(self) -> list[str]:
+        """Rebuild the engine with the robots' TCP poses as the initial poses of `robot_tcp` satellites."""
+        if not self._tcp_sats:
+            return []
+        now = self.bus.clock.now_ns()
+        poses, problems = take_initial_poses(self.scenario, {r: self._robot_entry(r, now) for _, r in self._tcp_sats})
+        if problems:
+            log.warning("initial pose from the robots refused", extra={"problems": problems})
+            return problems
+        specs = [dataclasses.replace(sp, position_m=poses[sp.id][0], orientation_xyzw=poses[sp.id][1])
+                 if sp.id in poses else sp for sp in self._base_specs]
+        self.engine = OdsEngine(specs, self.omega, self.scenario.ods.step_s)
+        log.info("initial poses from the robots' TCPs",
+                 extra={k: [round(x, 6) for x in (*v[0].tolist(), *v[1].tolist())] for k, v in poses.items()})
+        return []
+
+    def _mirrored_poses(self, now_ns: int) -> dict[str, tuple[list[float], list[float]]]:
+        """Before the start, a `robot_tcp` satellite is where its robot's TCP is (so nothing pulls the arm away)."""
+        out = {}
+        for sat_id, robot in self._tcp_sats:
+            entry = self._robot_entry(robot, now_ns)
+            if entry is not None and entry[1] <= 0.5:
+                p, q = tcp_pose_R(entry[0])
+                out[sat_id] = (p.tolist(), q.tolist())
+        return out
 
     def status(self) -> tuple[str, str, dict[str, float | int | str | bool]]:
         """Run state, pause reason, scenario time and wrench-input counters."""
