@@ -237,7 +237,9 @@ class FtSensorNode(Node):
         self.processor = WrenchProcessor(
             ProcessorConfig(
                 sensor_T_com=self.sensor_T_com,
-                payload_mass_kg=lab_robot.payload_mass_kg,
+                # a backend whose robot already removed the payload's weight (ur, source tcp) gets no second one
+                payload_mass_kg=(0.0 if getattr(self.backend, "payload_compensated", False)
+                                 else lab_robot.payload_mass_kg),
                 payload_com_sensor_m=np.asarray(lab_robot.payload_com_m, float),
                 gravity_lab=np.array([0.0, 0.0, -lab.lab.gravity_mps2]),
                 cutoff_hz=pr.lowpass_hz or None,

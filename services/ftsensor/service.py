@@ -3,13 +3,18 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 from services.ftsensor.node import CanBackend, FtSensorNode, SimBackend
 from services.interfaces.keys import Keys
-from services.interfaces.lab import LabSensor, load_lab
+from services.interfaces.lab import Lab, LabSensor, load_lab
 from services.interfaces.scenario import load_scenario
 from services.runtime.service import ServiceConfig, run_node_service
 from services.runtime.zenoh_bus import ZenohBus
+
+if TYPE_CHECKING:
+    from services.ftsensor.ur_backend import UrFtBackend
 
 
 def can_backend(cal: LabSensor, emulate: bool, physics: SimBackend) -> CanBackend:
@@ -52,11 +57,31 @@ def _make(bus: ZenohBus, cfg: ServiceConfig, args: argparse.Namespace) -> FtSens
         def factory(sim: SimBackend) -> CanBackend:
             return can_backend(cal, args.can_emulator, sim)
 
+    elif kind == "ur":
+        factory = ur_factory(lab, cfg.id, scenario.satellite_of_sensor(cfg.id).robot)
     return FtSensorNode(bus, Keys(cfg.key_prefix), scenario, lab, cfg.id, factory, seed=args.seed)
 
 
+def ur_factory(lab: Lab, sensor_id: str, robot_id: str) -> Callable[[SimBackend], UrFtBackend]:
+    """The robot's built-in F/T sensor over RTDE (`services.ftsensor.ur_backend`), configured from the lab file."""
+    from services.core.frames import pose_of_se3
+    from services.ftsensor.ur_backend import UrFtBackend, UrFtParams
+
+    cal = lab.sensor_by_id(sensor_id)
+    rob = lab.robot_by_id(robot_id)
+    params = UrFtParams(host=rob.ur_rtde.host, frequency_hz=rob.ur_rtde.frequency_hz, source=cal.ur_source,
+                        force_range_n=cal.ur_force_range_n, torque_range_nm=cal.ur_torque_range_nm,
+                        stale_after_s=cal.ur_stale_after_s, payload_mass_kg=rob.payload_mass_kg)
+
+    def factory(_sim: SimBackend) -> UrFtBackend:
+        return UrFtBackend(params, pose_of_se3(rob.sensor_T_com.se3()), pose_of_se3(rob.flange_T_sensor.se3()))
+
+    return factory
+
+
 def _extra(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--backend", default="", choices=["", "sim", "can"], help="sensor backend (default: scenario's)")
+    p.add_argument("--backend", default="", choices=["", "sim", "can", "ur"],
+                   help="sensor backend (default: scenario's; ur = the robot's built-in sensor over RTDE)")
     p.add_argument("--can-emulator", action="store_true",
                    help="with --backend can: talk CAN to the in-process ATI device emulator on a virtual bus "
                         "(it feels the simulated contact physics) instead of the lab's bus")

@@ -93,6 +93,12 @@ class LabSensor(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     can_base_id: Annotated[int, msgspec.Meta(ge=0, le=0x7F)] = 0x20
     can_timeout_s: Annotated[float, msgspec.Meta(gt=0, le=1)] = 0.01
     calibration_index: Annotated[int, msgspec.Meta(ge=0, le=15)] = 0
+    #: sensor backend `ur` (the robot's built-in sensor over RTDE): "tcp" = getActualTCPForce (base axes, about
+    #: the TCP, payload compensated by the robot), "raw" = getFtRawWrench (flange axes, uncompensated)
+    ur_source: Literal["tcp", "raw"] = "tcp"
+    ur_force_range_n: Annotated[float, msgspec.Meta(gt=0)] = 100.0
+    ur_torque_range_nm: Annotated[float, msgspec.Meta(gt=0)] = 10.0
+    ur_stale_after_s: Annotated[float, msgspec.Meta(gt=0, le=1)] = 0.005
 
     def __post_init__(self) -> None:
         try:

@@ -132,7 +132,8 @@ class FakeUrController:
     watchdog_kicks: int = 0
     #: robot time [s] since the controller started (getTimestamp)
     time_s: float = 0.0
-    #: when set, the timestamp stops advancing (a stuck RTDE stream) while the robot keeps moving
+    #: when set, the data package stops updating (a stuck RTDE stream: same timestamp, same values) while the robot
+    #: keeps moving
     freeze_timestamp: bool = False
     calls: list[tuple] = field(default_factory=list)
     record_calls: bool = True
@@ -145,6 +146,7 @@ class FakeUrController:
         self._last_kick_s = 0.0
         self._pushes: list[tuple[float, float, list[float]]] = []  # (start, end, wrench)
         self._stamp_s = self.time_s
+        self._frozen: dict[str, object] | None = None
         self.stop_reason = ""
 
     # ---- helpers for tests (the "pendant" and the physical world) ---------------------------------------------
@@ -309,12 +311,16 @@ class FakeUrController:
     def snapshot(self) -> dict[str, object]:
         """Everything the receive interface reports (one RTDE data package)."""
         with self.lock:
-            return {
+            if self.freeze_timestamp and self._frozen is not None:
+                return self._frozen
+            snap = {
                 "q": list(self.q), "qd": list(self.qd), "tcp_force": self.wrench_now(), "tcp_pose": self.tcp_pose(),
                 "ft_raw": self.raw_wrench(), "timestamp": self._stamp_s, "robot_mode": self.robot_mode,
                 "safety_mode": self.safety_mode, "safety_bits": self.safety_bits(), "robot_status": self.robot_status(),
                 "program_running": self.program_running, "payload": self.payload_mass_kg,
             }
+            self._frozen = snap if self.freeze_timestamp else None
+            return snap
 
     def safety_bits(self) -> int:
         """getSafetyStatusBits."""
