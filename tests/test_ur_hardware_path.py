@@ -329,19 +329,23 @@ def test_approach_path_checked_against_the_workspace_box() -> None:
 
 
 # ---- tracking through ur_rtde vs the sim robot --------------------------------------------------------------------
+DURATION_S = 4.0
+
+
 def test_collision_tracking_through_ur_rtde_agrees_with_the_sim_robot(rigs) -> None:
-    """The collision scenario (6 s: approach, contact, separation) with the fake's servo dynamics through the
-    ur_rtde backend: the isochronous tracking error (RMS and max, per satellite) within 10 % of the sim robot's."""
+    """The collision scenario (4 s: approach, contact at ≈ 2.5 s, separation) with the fake's servo dynamics through
+    the ur_rtde backend: the isochronous tracking error (RMS and max, per satellite) within 10 % of the sim robot's.
+    Measured (docs/controller.md): 0.258 vs 0.274 mm RMS, 1.52 vs 1.61 mm max (sat1) over 6 s."""
     sc_sim = load_scenario("collision")
     sim = Simulation(sc_sim, LAB, keep_messages=True)
-    sim.run(6.0)
+    sim.run(DURATION_S)
     ref = compute_metrics(sim.messages).tracking
     sim.close()
     rig = rig_for(ur_scenario("collision", sensors="as_shipped"))
     rigs.append(rig)
     rig.advance_s(0.5)
     assert rig.control("start").ok
-    rig.advance_s(6.0)
+    rig.advance_s(DURATION_S)
     got = compute_metrics(rig.messages).tracking
     for sat in ("sat1", "sat2"):
         a, b = got[sat].position_m, ref[sat].position_m

@@ -208,18 +208,20 @@ def test_module_selection_never_falls_back(monkeypatch) -> None:
 
 
 # ---- the fake's servo dynamics against closed forms --------------------------------------------------------------
-def test_fake_servo_ramp_lag_equals_lookahead() -> None:
-    """On a joint ramp at v (below the limits), a = gain·(q_t − q − T·dq) settles at dq = v, q_t − q = T·v: the lag
-    is the lookahead time exactly. Tolerance one servo period (2 ms): the target steps once per period, so measured
-    against the newest target the lag is T minus up to one period."""
-    c = fake_rtde.FakeUrController(q=[0.0] * 6)
+@pytest.mark.parametrize(("law", "lag"), [("velocity", 0.1 + 1 / 300.0), ("acceleration", 0.1)])
+def test_fake_servo_ramp_lag(law, lag) -> None:
+    """On a joint ramp at v (below the limits) the law settles at dq = v: velocity law dq = gain·(q_t − q − T·dq) ⇒
+    q_t − q = (T + 1/gain)·v; acceleration law ddq = 0 ⇒ q_t − q = T·v. Tolerance one servo period (2 ms): the
+    target steps once per period, so measured against the newest target the lag is short by up to one period."""
+    c = fake_rtde.FakeUrController(q=[0.0] * 6, servo_law=law)
     v, T = 0.3, 0.1
     for k in range(1, 1501):  # 3 s
         c.servo([v * k * 0.002] + [0.0] * 5, 0.002, T, 300.0)
         c.advance(0.002)
-    lag = (v * 1500 * 0.002 - c.q[0]) / v
-    assert abs(lag - T) <= 0.002, lag
-    assert c.qd[0] == pytest.approx(v, rel=1e-3)
+    measured = (v * 1500 * 0.002 - c.q[0]) / v
+    assert abs(measured - lag) <= 0.002, measured
+    # the velocity law reacts within a period (gain/(1 + gain·T)·2 ms ≈ 2 % of the step): ±1.5 % at a period's end
+    assert c.qd[0] == pytest.approx(v, rel=0.015)
 
 
 def test_fake_servo_speed_limit_and_stops() -> None:

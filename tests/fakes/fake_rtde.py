@@ -14,11 +14,17 @@ checks them against the installed wheel's docstrings). Both interfaces attach to
 Servo dynamics (URScript servoj, as UR documents it): "the gain parameter works the same way as the P-term of a PID
 controller, where it adjusts the current position towards the desired (q)"; "lookahead_time is used to project the
 current position forward in time with the current velocity". Per joint, integrated at 2 kHz inside the 500 Hz
-controller step: ``a = gain·(q_target − (q + lookahead·dq))``, clipped to the joint's acceleration limit, then the
-speed clipped to the UR10e's joint speed limits (120/120/180/180/180/180 °/s); the target is held until the next
-servoJ, as UR's servo loop does. Ramp-following lag: exactly ``lookahead`` (ddq = 0 ⇒ q_target − q = lookahead·dq).
-This is an independent model of the same documented behaviour as the sim robot's (which uses a smoothing filter
-and a first-order loop): the two agree on the lag, not on the transient.
+controller step, the P-term acts on the error to the projected position, e = q_target − (q + lookahead·dq):
+
+* ``servo_law = "velocity"`` (default): it commands the joint velocity, dq = gain·e, i.e. (solving for dq)
+  dq = gain·(q_target − q)/(1 + gain·lookahead): a first-order lag of time constant lookahead + 1/gain;
+* ``servo_law = "acceleration"``: it commands the acceleration, ddq = gain·e: a second-order loop
+  (ω = √gain, ζ = lookahead·√gain/2 ≈ 0.87 at the defaults) whose ramp-following lag is exactly lookahead.
+
+Either way the acceleration is clipped to the joint's limit, the speed to the UR10e's joint speed limits
+(120/120/180/180/180/180 °/s), and the target is held until the next servoJ, as UR's servo loop does. UR publishes
+neither law; docs/controller.md gives the tracking numbers of both. An independent model of the same documented
+behaviour as the sim robot's (a smoothing filter followed by a proportional loop).
 
 Modes (the numbers of UR's RTDE interface, see ``getRobotMode``/``getSafetyMode``/``getSafetyStatusBits``/
 ``getRobotStatus`` docstrings): the test can put the robot into a protective stop (servo stops, program stops),
@@ -119,6 +125,8 @@ class FakeUrController:
     reduced_speed_fraction: float = 0.25
     #: False: servoJ targets are reached at once (the old fake), True: UR's servo dynamics (module docstring)
     dynamics: bool = True
+    #: how the servo law's output acts (module docstring): "velocity" (default) or "acceleration"
+    servo_law: str = "velocity"
     step_s: float = 0.002
     substeps: int = 4
     reachable: bool = True
@@ -147,6 +155,7 @@ class FakeUrController:
         self._pushes: list[tuple[float, float, list[float]]] = []  # (start, end, wrench)
         self._stamp_s = self.time_s
         self._frozen: dict[str, object] | None = None
+        self._cache: tuple[tuple, dict[str, object]] | None = None
         self.stop_reason = ""
 
     # ---- helpers for tests (the "pendant" and the physical world) ---------------------------------------------
@@ -248,6 +257,10 @@ class FakeUrController:
             for j in range(6):
                 if stopping or not self.servoing:  # brake on the path at the acceleration limit
                     a = max(-a_max, min(a_max, -qd[j] / hs))
+                elif self.dynamics and self.servo_law == "velocity":
+                    # v = gain·(q_t − (q + T·v))  ⇒  v = gain·(q_t − q)/(1 + gain·T), limited in acceleration
+                    v_des = self._gain * (self._target[j] - q[j]) / (1.0 + self._gain * self._lookahead)
+                    a = max(-a_max, min(a_max, (v_des - qd[j]) / hs))
                 elif self.dynamics:
                     a = self._gain * (self._target[j] - (q[j] + self._lookahead * qd[j]))
                     a = max(-a_max, min(a_max, a))
@@ -313,6 +326,10 @@ class FakeUrController:
         with self.lock:
             if self.freeze_timestamp and self._frozen is not None:
                 return self._frozen
+            key = (self.time_s, self.safety_mode, self.robot_mode, self.program_running, self.payload_mass_kg,
+                   len(self._pushes), *self.q, *self.qd, *self.tcp_force, *self.tcp_offset)
+            if self._cache is not None and self._cache[0] == key:  # the same data package (one per step)
+                return self._cache[1]
             snap = {
                 "q": list(self.q), "qd": list(self.qd), "tcp_force": self.wrench_now(), "tcp_pose": self.tcp_pose(),
                 "ft_raw": self.raw_wrench(), "timestamp": self._stamp_s, "robot_mode": self.robot_mode,
@@ -320,6 +337,7 @@ class FakeUrController:
                 "program_running": self.program_running, "payload": self.payload_mass_kg,
             }
             self._frozen = snap if self.freeze_timestamp else None
+            self._cache = (key, snap)
             return snap
 
     def safety_bits(self) -> int:
