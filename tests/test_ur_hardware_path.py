@@ -372,7 +372,7 @@ def test_ur_sensor_refuses_a_wrong_robot_payload() -> None:
     fake.payload_mass_kg = 0.2
     fake_rtde.CONTROLLERS["ur-x"] = fake
     try:
-        with pytest.raises(ValueError, match="1.200 kg"):
+        with pytest.raises(ValueError, match=r"1\.200 kg"):
             UrFtBackend(UrFtParams(host="ur-x", payload_mass_kg=1.2), ((1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0), (0, 0, 0)),
                         ((1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0), (0, 0, 0)), fake_rtde.RTDEReceiveInterface)
     finally:
