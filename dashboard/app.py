@@ -46,6 +46,8 @@ from services.interfaces.convert import vec
 from services.interfaces.keys import Keys
 from services.interfaces.lab import Lab, load_lab
 from services.interfaces.messages import (
+    ApproachReply,
+    ApproachRequest,
     ContactWrench,
     EStop,
     Gains,
@@ -111,6 +113,18 @@ class Options:
     env_map: bool = True
     expect_recorder: bool = False
     stale_after_s: float = 2.0
+
+
+def approach_text(m: Any) -> str:
+    """What the approach panel shows for a robot's latest state: the robot's mode, and the approach."""
+    if m is None:
+        return "Arm: —"
+    mode = "" if m.robot_mode == "normal" else f" · robot **{m.robot_mode}** (release to resume)"
+    if m.hold_reason == "approaching":
+        return f"Arm: **approaching** the start pose · {max(0.0, m.approach_progress):.0%}{mode}"
+    if m.hold_reason == "approach_required":
+        return f"Arm: **away from the start pose** · approach on command{mode}"
+    return f"Arm: {m.mode}{' (' + m.hold_reason + ')' if m.hold_reason else ''}{mode}"
 
 
 def _now_s() -> float:
@@ -463,6 +477,21 @@ class Dashboard:
                     self.gain_replies[r.id] = gui.add_text(f"Gains reply ({r.id})", "", disabled=True)
                     self.gain_widgets[r.id] = w
                     self._gain_locks.setdefault(r.id, threading.Lock())
+        self.approach_md: dict[str, Any] = {}
+        self.approach_replies: dict[str, Any] = {}
+        with self.tab_run:
+            for r in self.scenario.robot:
+                folder = gui.add_folder(f"Approach {r.id} (real arm)", expand_by_default=r.backend != "sim")
+                self.gui_dynamic.append(folder)
+                with folder:
+                    self.approach_md[r.id] = gui.add_markdown(approach_text(None))
+                    go = gui.add_button(f"Approach start pose ({r.id})",
+                                        hint="Move the arm to the scenario's start pose along a checked joint path "
+                                             f"at {r.approach_speed_fraction:.0%} of the joint speed limits")
+                    go.on_click(lambda _e, rid=r.id: self.approach_command(rid, "start"))
+                    ab = gui.add_button(f"Abort approach ({r.id})", color="red")
+                    ab.on_click(lambda _e, rid=r.id: self.approach_command(rid, "abort"))
+                    self.approach_replies[r.id] = gui.add_text(f"Approach reply ({r.id})", "", disabled=True)
         with self.tab_sensors:
             folder = gui.add_folder("Operator push / tare")
             self.gui_dynamic.append(folder)
@@ -628,6 +657,22 @@ class Dashboard:
                 text = f"FAILED · {err}"
         if reply_box is not None:
             reply_box.value = text
+        return text
+
+    def approach_command(self, robot_id: str, op: str) -> str:
+        """Start or abort a real arm's approach to the start pose (the controller's approach queryable)."""
+        if not self._alive("controller", robot_id):
+            text = f"not sent ({op}): controller/{robot_id} is not alive"
+        else:
+            try:
+                rep = self.bus.query(self.keys.robot_approach(robot_id), ApproachRequest(op=op), ApproachReply,
+                                     self.opts.query_timeout_s)[0]
+                text = _fmt_reply(rep.ok, f"{rep.state} · {rep.message}" if rep.message else rep.state)
+            except QueryError as err:
+                text = f"FAILED · {err}"
+        box = self.approach_replies.get(robot_id)
+        if box is not None:
+            box.value = text
         return text
 
     def _show_gains(self, robot_id: str, gains: Gains) -> None:
@@ -861,6 +906,10 @@ class Dashboard:
             for raw in self.samplers["raw"].drain():  # the newest raw reading per sensor
                 self.health.on_raw_wrench(raw, now)
             rows = self.health.rows(now)
+            approach = {rid: approach_text(self.robot_latest.get(rid)) for rid in getattr(self, "approach_md", {})}
+        for rid, text in approach.items():
+            if self.approach_md[rid].content != text:
+                self.approach_md[rid].content = text
         content = mp.health_html(rows)
         if content != self.health_html.content:
             self.health_html.content = content

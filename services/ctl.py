@@ -6,6 +6,7 @@
     orbitemu ctl --connect ... gains robot_1 [--set p_trans=20 --set iterations=5]
     orbitemu ctl --connect ... push ft_1 --direction 0 1 0 --magnitude 0.2 --duration 0.5
     orbitemu ctl --connect ... tare ft_1 | clear-fault ft_1
+    orbitemu ctl --connect ... approach robot_1 [--abort | --status] [--speed-fraction 0.1]
     orbitemu ctl --connect ... alive
 """
 
@@ -22,6 +23,8 @@ import zenoh
 from services.interfaces import codec
 from services.interfaces.keys import Keys
 from services.interfaces.messages import (
+    ApproachReply,
+    ApproachRequest,
     EStop,
     GainsReply,
     GainsRequest,
@@ -57,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="orbitemu ctl", description="Operate a running scenario.",
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     p.add_argument("command", choices=["start", "pause", "resume", "reset", "stop", "status", "load", "estop",
-                                       "release", "gains", "push", "tare", "clear-fault", "alive"])
+                                       "release", "gains", "push", "tare", "clear-fault", "alive", "approach"])
     p.add_argument("target", nargs="?", default="", help="scenario (load), robot (gains) or sensor (push, tare)")
     p.add_argument("--key-prefix", default="emu")
     p.add_argument("--timeout", type=float, default=2.0, help="reply timeout [s]")
@@ -66,6 +69,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--direction", type=float, nargs=3, default=[1.0, 0.0, 0.0], help="push direction in R")
     p.add_argument("--magnitude", type=float, default=0.1, help="push force [N]")
     p.add_argument("--duration", type=float, default=0.5, help="push duration [s]")
+    p.add_argument("--abort", action="store_true", help="approach: abort a running approach")
+    p.add_argument("--status", action="store_true", help="approach: report only")
+    p.add_argument("--speed-fraction", type=float, default=None,
+                   help="approach: fraction of the joint speed limits (default: the scenario's, 0.1)")
     add_zenoh_args(p)
     args = p.parse_args(argv)
     keys = Keys(args.key_prefix)
@@ -103,6 +110,14 @@ def main(argv: list[str] | None = None) -> int:
                 reply = query(session, keys.ft_command(args.target), req, SensorCommandReply, args.timeout)[0]
                 _print(reply)
                 return 0 if reply.ok else 1
+            if cmd == "approach":
+                if not args.target:
+                    raise ValueError("approach needs a robot id")
+                op = "abort" if args.abort else "status" if args.status else "start"
+                areq = ApproachRequest(op=op, speed_fraction=args.speed_fraction)
+                areply = query(session, keys.robot_approach(args.target), areq, ApproachReply, args.timeout)[0]
+                _print(areply)
+                return 0 if areply.ok else 1
             # alive
             for r in session.liveliness().get(keys.alive_all, timeout=args.timeout):
                 if r.ok is not None:

@@ -47,10 +47,13 @@ def _robot(clock: Clock | None = None, **kw) -> UrRtdeRobot:
 
 
 def test_connect_sets_watchdog_and_reads(ctrl) -> None:
-    """Construction connects both interfaces at 500 Hz and enables the watchdog; read maps the getters."""
+    """Construction connects both interfaces at 500 Hz; the watchdog is armed with the first set-point (nobody
+    kicks it before the loop runs); read maps the getters."""
     ctrl.tcp_force = [1.0, 2.0, 3.0, 0.1, 0.2, 0.3]
     r = _robot(watchdog_min_frequency_hz=20.0)
-    assert ("control.__init__", "ur-left", 500.0) in ctrl.calls and ctrl.watchdog_min_frequency == 20.0
+    assert ("control.__init__", "ur-left", 500.0) in ctrl.calls and ctrl.watchdog_min_frequency is None
+    r.send(np.array(ctrl.q), np.zeros(6), 0.002)
+    assert ctrl.watchdog_min_frequency == 20.0 and ctrl.watchdog_kicks == 1
     m = r.read()
     np.testing.assert_allclose(m.q, ctrl.q)
     np.testing.assert_allclose(m.tcp_force, [1.0, 2.0, 3.0, 0.1, 0.2, 0.3])

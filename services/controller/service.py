@@ -29,7 +29,8 @@ def backend_factory(kind: str, lab: Lab, robot_id: str):
         def make(_model: Ur10eModel, _q0: np.ndarray) -> RobotBackend:
             return UrRtdeRobot(UrRtdeParams(host=cfg.host, frequency_hz=cfg.frequency_hz,
                                             lookahead_time_s=cfg.servo_lookahead_s, gain=cfg.servo_gain,
-                                            watchdog_min_frequency_hz=cfg.watchdog_hz))
+                                            watchdog_min_frequency_hz=cfg.watchdog_hz,
+                                            stale_after_s=cfg.stale_after_s))
 
         return make
     raise ValueError(f"unknown robot backend {kind!r} (allowed: sim, ur_rtde)")

@@ -61,6 +61,8 @@ class UrRtde(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     servo_lookahead_s: Annotated[float, msgspec.Meta(ge=0.03, le=0.2)] = 0.1
     servo_gain: Annotated[float, msgspec.Meta(ge=100, le=2000)] = 300.0
     watchdog_hz: Annotated[float, msgspec.Meta(ge=0)] = 10.0
+    #: the robot's data package not advancing for this long holds the controller ("stale_data") [s]
+    stale_after_s: Annotated[float, msgspec.Meta(gt=0, le=1)] = 0.02
 
 
 class LabRobot(msgspec.Struct, forbid_unknown_fields=True, frozen=True):

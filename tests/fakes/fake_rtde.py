@@ -428,6 +428,47 @@ def _dispatch(c: FakeUrController, op: str, args: tuple) -> object:
     raise ValueError(f"fake RTDE: unknown operation {op!r}")
 
 
+#: What a test may do to a served robot (FakeUrController methods) besides reading `state`.
+ADMIN_OPS = ("push", "protective_stop", "emergency_stop", "reduced_mode", "drop_connection", "restore_connection",
+             "release")
+
+
+def _admin(c: FakeUrController, op: str, args: tuple) -> object:
+    if op == "state":
+        return {"time_s": c.time_s, "impulse": list(c.impulse), "q": list(c.q), "qd": list(c.qd),
+                "tcp_pose_matrix": c.tcp_pose_matrix().tolist(), "safety_mode": c.safety_mode}
+    if op not in ADMIN_OPS:
+        raise ValueError(f"fake RTDE: unknown admin operation {op!r}")
+    getattr(c, op)(*args)
+    return True
+
+
+class FakeUrAdmin:
+    """The test's handle on a robot served by another process (`python -m tests.fakes.fake_rtde`)."""
+
+    def __init__(self, host: str) -> None:
+        ep = _parse_endpoint(host)
+        if ep is None:
+            raise ValueError(f"not a fake endpoint: {host!r}")
+        self._link = _Remote(ep, "admin")
+
+    def state(self) -> dict[str, object]:
+        """Robot time, delivered impulse, joints, TCP pose (4×4 list), safety mode."""
+        r = self._link.call("admin.state")
+        if not isinstance(r, dict):
+            raise RuntimeError("fake RTDE server did not answer")
+        return r
+
+    def __getattr__(self, op: str):  # type: ignore[no-untyped-def]
+        if op not in ADMIN_OPS:
+            raise AttributeError(op)
+        return lambda *args: self._link.call(f"admin.{op}", *args)
+
+    def close(self) -> None:
+        """Close the admin link."""
+        self._link.close()
+
+
 def _parse_endpoint(hostname: str) -> tuple[str, int] | None:
     host, sep, port = hostname.rpartition(":")
     if not sep or not port.isdigit():
@@ -614,24 +655,30 @@ class FakeUrServer:
         try:
             hello = _dec.decode(f.readline() or b"{}")
             c = self.ctrl
-            if not c.reachable or (not c.connected and not c.reconnect_succeeds):
+            admin = hello.get("hello") == "admin"  # the test's link: survives a dropped RTDE connection
+            if not admin and (not c.reachable or (not c.connected and not c.reconnect_succeeds)):
                 s.sendall(_enc.encode({"ok": False}) + b"\n")
                 s.close()
                 return
-            with c.lock:
-                c.connected = True
+            if not admin:
+                with c.lock:
+                    c.connected = True
             s.sendall(_enc.encode({"ok": True, "state": c.snapshot()}) + b"\n")
             with self._lock:
-                (self._receivers if hello.get("hello") == "receive" else self._clients).append(s)
+                if not admin:
+                    (self._receivers if hello.get("hello") == "receive" else self._clients).append(s)
             if hello.get("hello") == "receive":
+                s.settimeout(0.05)  # a client that stops reading is dropped, never stalls the robot's clock
                 return  # the clock thread writes to it
             for line in f:
                 req = _dec.decode(line)
                 with c.lock:
-                    if not c.connected:
+                    if not c.connected and not admin:
                         break
                     args = tuple(req.get("args", ()))
-                    if req["op"] == "servoJ":
+                    if req["op"].startswith("admin."):  # the test's side: the pendant and the physical world
+                        result = _admin(c, req["op"][6:], args)
+                    elif req["op"] == "servoJ":
                         q, t, la, g = args
                         result: object = c.servo(q, t, la, g)
                     else:
@@ -858,3 +905,39 @@ class RTDEReceiveInterface:
         if self._local is not None:
             self._local.record(("receive.disconnect",))
         self._link.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Serve one fake UR10e of a lab in real time: ``python -m tests.fakes.fake_rtde --robot robot_1 --q ...``.
+
+    Prints ``fake-ur listening 127.0.0.1:PORT``; runs until SIGTERM. Its own process (SCHED_FIFO where permitted),
+    like the robot's controller: the robot's clock must not share a GIL with a busy test."""
+    import argparse
+    import os
+    import signal
+
+    p = argparse.ArgumentParser(prog="fake_rtde")
+    p.add_argument("--lab", default="default")
+    p.add_argument("--robot", required=True)
+    p.add_argument("--q", type=float, nargs=6, required=True)
+    p.add_argument("--port", type=int, default=0)
+    p.add_argument("--rt-priority", type=int, default=60)
+    args = p.parse_args(argv)
+    from services.interfaces.lab import load_lab
+    from tests.fakes.ur_rig import fake_for
+
+    if args.rt_priority:
+        with contextlib.suppress(OSError, AttributeError):
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
+    server = FakeUrServer(fake_for(load_lab(args.lab), args.robot, args.q), args.port).start()
+    print(f"fake-ur listening {server.host}", flush=True)
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    signal.signal(signal.SIGINT, lambda *_: done.set())
+    done.wait()
+    server.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

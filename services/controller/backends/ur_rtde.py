@@ -5,7 +5,8 @@
   ``pace_with_robot`` the call is framed by ``initPeriod``/``waitPeriod`` so the loop runs on the robot's clock.
   A False from servoJ or kickWatchdog (the script did not take the command) is a fault: the next ``read`` reports
   the mode ``command_rejected`` and the controller holds.
-* RTDE watchdog: ``setWatchdog(min_frequency)`` at connect; if the loop stalls, the robot's script stops.
+* RTDE watchdog: ``setWatchdog(min_frequency)`` with the first set-point (and again after a script restart); if
+  the loop stalls, the robot's script stops (a hold sends no set-points: after a long hold ``recover`` restarts it).
 * ``hold``: ``servoStop(a)`` once per hold (decelerate and leave servo mode); its result is checked and counted.
 * ``read``, every cycle: ``getActualQ``, ``getActualQd``, ``getActualTCPForce`` and the robot's modes —
   ``getSafetyMode`` (1 normal; 2 reduced, 3 protective stop, 7 robot e-stop, ... by name), ``getRobotMode``
@@ -137,8 +138,7 @@ class UrRtdeRobot(RobotBackend):
             self._rtde_c = control_factory(params.host, params.frequency_hz)
         except RuntimeError as exc:
             raise ConnectionError(f"cannot connect to UR controller at {params.host!r}: {exc}") from exc
-        if not self._rtde_c.setWatchdog(params.watchdog_min_frequency_hz):
-            raise ConnectionError(f"UR controller at {params.host!r} refused setWatchdog")
+        self._watchdog_armed = False  # armed by the first send: between connect and the loop nobody would kick it
         self._last_q = np.asarray(self._rtde_r.getActualQ(), dtype=float)
         self._closed = False
         self._servoing = False
@@ -219,6 +219,13 @@ class UrRtdeRobot(RobotBackend):
         if len(q) != 6 or not all(math.isfinite(x) for x in q):
             raise ValueError(f"q_set must be 6 finite joint angles [rad], got {q_set!r}")
         p = self.params
+        if not self._watchdog_armed:
+            if not self._rtde_c.setWatchdog(p.watchdog_min_frequency_hz):
+                self.rejected_commands += 1
+                self._command_fault = "command_rejected"
+                log.warning("robot rejected setWatchdog", extra={"host": p.host})
+                return
+            self._watchdog_armed = True
         t_start = self._rtde_c.initPeriod() if p.pace_with_robot else None
         ok = self._rtde_c.servoJ(
             q, p.servo_speed_rad_s, p.servo_acceleration_rad_s2, float(period_s), p.lookahead_time_s, p.gain
@@ -258,6 +265,7 @@ class UrRtdeRobot(RobotBackend):
         if mode == "program_stopped":
             if not self._rtde_c.reuploadScript():
                 return False, "reuploadScript failed"
+            self._watchdog_armed = False  # a fresh script: arm it again with the next set-point
             mode = self._mode_now()
         if mode == "program_stopped":  # the package after the restart has not arrived yet: the script runs
             mode = "normal" if self._rtde_c.isProgramRunning() else mode
