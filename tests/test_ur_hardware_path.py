@@ -377,3 +377,27 @@ def test_ur_sensor_refuses_a_wrong_robot_payload() -> None:
                         ((1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0), (0, 0, 0)), fake_rtde.RTDEReceiveInterface)
     finally:
         fake_rtde.CONTROLLERS.clear()
+
+
+def test_dashboard_shows_the_approach_and_the_robot_mode() -> None:
+    """The dashboard's approach panel text: progress while approaching, the request while away, the mode by name."""
+    from dashboard.app import approach_text
+
+    assert "approaching" in approach_text(msgspec.structs.replace(_state(), hold_reason="approaching"))
+    assert "42%" in approach_text(msgspec.structs.replace(_state(), hold_reason="approaching", approach_progress=0.42))
+    assert "away from the start pose" in approach_text(msgspec.structs.replace(_state(),
+                                                                               hold_reason="approach_required"))
+    text = approach_text(msgspec.structs.replace(_state(), hold_reason="robot_mode", robot_mode="protective_stop"))
+    assert "protective_stop" in text and "release" in text
+    assert approach_text(None) == "Arm: —"
+
+
+def _state() -> RobotState:
+    from services.interfaces.messages import Pose, Quaternion, Twist, Vector3
+
+    z = Vector3(0.0, 0.0, 0.0)
+    pose = Pose(position=z, orientation=Quaternion(0.0, 0.0, 0.0, 1.0))
+    return RobotState(timestamp=Time(sec=0, nsec=0), robot_id="robot_1", sat_id="sat1", q=[0.0] * 6, dq=[0.0] * 6,
+                      q_cmd=[0.0] * 6, tcp_base=pose, tcp_R=pose, tcp_twist_R=Twist(linear=z, angular=z),
+                      mode="holding", hold_reason="", position_error_m=0.0, rotation_error_rad=0.0, cycle=0,
+                      overruns=0)
