@@ -47,13 +47,15 @@ from services.ods.engine import SatelliteSpec
 
 T = TypeVar("T")
 RobotBackendKind = Literal["sim", "ur_rtde"]
-SensorBackendKind = Literal["sim", "can", "can_emulator"]
+SensorBackendKind = Literal["sim", "can", "can_emulator", "ur"]
+InitialPose = Literal["file", "robot_tcp"]
 SolverName = Literal["vfdm", "pinv", "dls", "transpose"]
 PushApplier = Literal["ods", "sensor", "none"]
 
 ROBOT_BACKENDS: tuple[str, ...] = ("sim", "ur_rtde")
-SENSOR_BACKENDS: tuple[str, ...] = ("sim", "can", "can_emulator")
-#: Sensor backends that feel the simulated world (contact between the mockups, scripted pushes).
+SENSOR_BACKENDS: tuple[str, ...] = ("sim", "can", "can_emulator", "ur")
+#: Sensor backends that feel the simulated world (contact between the mockups, scripted pushes); a real sensor
+#: (`can` hardware, the UR10e's built-in `ur`) does not, so the ODS applies the scripted pushes itself.
 FEELING_BACKENDS: tuple[str, ...] = ("sim", "can_emulator")
 
 #: Phases of the node families on the shared time grid [s]: sensor, then ODS, then controller within each
@@ -68,9 +70,9 @@ class Overrides:
     """How the scenario is run, beyond what its files say.
 
     Attributes:
-        simulate: in-process simulation: every robot and sensor is simulated (a `can` sensor becomes `sim`).
+        simulate: in-process simulation: every robot and sensor is simulated (a `can` or `ur` sensor becomes `sim`).
         robot_backend: robot id → backend ("sim" | "ur_rtde"), instead of the scenario's.
-        sensor_backend: sensor id → backend ("sim" | "can" | "can_emulator"), instead of the scenario's.
+        sensor_backend: sensor id → backend ("sim" | "can" | "can_emulator" | "ur"), instead of the scenario's.
         seed: seed of the simulated sensors' noise.
     """
 
@@ -111,6 +113,12 @@ class SatellitePlan:
     pushes: tuple[Push, ...]
     #: who applies the scripted pushes: "sensor" (felt and measured), "ods" (added by the ODS), "none"
     push_applier: PushApplier
+    #: where the initial pose comes from: "file" (`spec`) or "robot_tcp" (the robot's actual TCP, taken at start)
+    initial_pose: InitialPose = "file"
+    #: the backend of the robot carrying it ("" = no robot); the ODS follows the modes of real arms
+    robot_backend: str = ""
+    #: that robot's workspace box in its base frame (min, max) [m]: a TCP outside it gives no initial pose
+    workspace_m: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
 
     @property
     def id(self) -> str:
@@ -145,6 +153,18 @@ class OdsPlan:
     def direct_pushes(self) -> list[list[Push]]:
         """Per satellite, the pushes the ODS applies itself (those no sensor feels)."""
         return [list(s.pushes) if s.push_applier == "ods" else [] for s in self.satellites]
+
+    @property
+    def robot_tcp_satellites(self) -> list[tuple[str, str]]:
+        """(satellite id, robot id) of every satellite initialised from its robot's TCP."""
+        return [(s.id, s.robot) for s in self.satellites if s.initial_pose == "robot_tcp"]
+
+    @property
+    def watched_robots(self) -> list[str]:
+        """Robots whose states the ODS follows: real arms (their modes) and those giving an initial pose (a
+        simulated robot never leaves normal mode, so a sim run decodes no robot states it does not need)."""
+        tcp = {r for _, r in self.robot_tcp_satellites}
+        return [s.robot for s in self.satellites if s.robot and (s.robot in tcp or s.robot_backend != "sim")]
 
     @property
     def measured(self) -> list[str]:
@@ -183,6 +203,8 @@ class ControllerPlan:
     initial_orientation_xyzw: tuple[float, float, float, float]
     solver: SolverPlan
     control: ControllerParams
+    #: a real arm's operator-commanded approach to the start pose: this fraction of the joint speed limits
+    approach_speed_fraction: float = 0.1
 
 
 @dataclass(frozen=True)
@@ -223,6 +245,11 @@ class SensorPlan:
     #: the scripted pushes this sensor feels (empty unless it feels them: see `SatellitePlan.push_applier`)
     pushes: tuple[Push, ...]
     contact: ContactPlan
+    #: backend `ur`: the robot's RTDE link the built-in sensor is read through, and the lab's tool chain
+    ur_rtde: UrRtde | None = None
+    flange_T_sensor: pin.SE3 = field(default_factory=pin.SE3.Identity)
+    #: the lab's identified payload [kg] (backend `ur`: the robot's own payload setting must match it)
+    payload_mass_kg: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -255,6 +282,8 @@ class DashboardRobot:
     flange_T_com: pin.SE3
     q_seed_rad: tuple[float, ...]
     gains: IKGains
+    backend: RobotBackendKind = "sim"
+    approach_speed_fraction: float = 0.1
 
 
 @dataclass(frozen=True)
@@ -454,7 +483,14 @@ def _satellite_plans(scenario: Scenario, ov: Overrides) -> tuple[SatellitePlan, 
         if s.push:
             felt = bool(s.sensor) and _sensor_backend(scenario, s.sensor, ov) in FEELING_BACKENDS
             applier = "sensor" if felt else "ods"
-        out.append(SatellitePlan(spec, _v3(s.size_m), s.robot, s.sensor, tuple(s.push), applier))
+        box = None
+        if s.robot:
+            ctl = _control_params(scenario, s.robot)
+            box = (ctl.workspace_min_m, ctl.workspace_max_m)
+        out.append(SatellitePlan(spec, _v3(s.size_m), s.robot, s.sensor, tuple(s.push), applier,
+                                 initial_pose=s.initial_pose,
+                                 robot_backend=_robot_backend(scenario, s.robot, ov) if s.robot else "",
+                                 workspace_m=box))
     return tuple(out)
 
 
@@ -501,6 +537,7 @@ def compile_plan(scenario: Scenario, lab: Lab, overrides: Overrides | None = Non
                 start_at_target=r.start_at_target and backend == "sim",
                 initial_position_m=_v3(s.position_m), initial_orientation_xyzw=_q4(s.orientation_xyzw),
                 solver=_solver_plan(scenario, sat.robot), control=_control_params(scenario, sat.robot),
+                approach_speed_fraction=r.approach_speed_fraction,
             )
         if sat.sensor:
             cfg = scenario.sensor_by_id(sat.sensor)
@@ -508,11 +545,13 @@ def compile_plan(scenario: Scenario, lab: Lab, overrides: Overrides | None = Non
             backend_s = _sensor_backend(scenario, sat.sensor, ov)
             sim, pr, dp = cfg.sim, cfg.processing, ProcessorConfig()
             sensor_T_com = lab_robot.sensor_T_com.se3()
+            cal = lab.sensor_by_id(sat.sensor) if backend_s != "sim" else None
+            ur_compensated = backend_s == "ur" and cal is not None and cal.ur_source == "tcp"
             others = tuple((o.id, o.size_m, o.robot, lab.lab_T_base(o.robot))
                            for o in sats if o.id != sat.id and o.robot)
             sensors[sat.sensor] = SensorPlan(
                 scenario=version, sensor_id=sat.sensor, sat_id=sat.id, robot_id=sat.robot, size_m=sat.size_m,
-                backend=backend_s, can=lab.sensor_by_id(sat.sensor) if backend_s != "sim" else None,
+                backend=backend_s, can=cal,
                 rate_hz=cfg.rate_hz, phase_s=PHASE_SENSOR_S, lab_T_R=lab.lab_T_R(),
                 lab_T_base=lab.lab_T_base(sat.robot), sensor_T_com=sensor_T_com, gravity_lab=gravity,
                 sim=SimSensorParams(
@@ -528,7 +567,9 @@ def compile_plan(scenario: Scenario, lab: Lab, overrides: Overrides | None = Non
                 rng_seed=int(sim.seed) * 1_000_003 + ov.seed + _stable_hash(sat.sensor),
                 processing=ProcessorConfig(
                     sensor_T_com=sensor_T_com,
-                    payload_mass_kg=lab_robot.payload_mass_kg,
+                    # the robot's built-in sensor read as the TCP wrench (`ur`, source tcp) comes with the payload's
+                    # weight removed by the robot: the processing removes it no second time
+                    payload_mass_kg=0.0 if ur_compensated else lab_robot.payload_mass_kg,
                     payload_com_sensor_m=np.asarray(lab_robot.payload_com_m, float),
                     gravity_lab=np.array(gravity),
                     cutoff_hz=pr.lowpass_hz or None,
@@ -539,13 +580,17 @@ def compile_plan(scenario: Scenario, lab: Lab, overrides: Overrides | None = Non
                 deadband_force_n=pr.deadband_force_n, deadband_torque_nm=pr.deadband_torque_nm,
                 pushes=sat.pushes if sat.push_applier == "sensor" else (),
                 contact=ContactPlan(scenario.contact.pose_source, contact, others, 1.0 / ods.loop_hz),
+                ur_rtde=lab_robot.ur_rtde if backend_s == "ur" else None,
+                flange_T_sensor=lab_robot.flange_T_sensor.se3(),
+                payload_mass_kg=lab_robot.payload_mass_kg,
             )
     dash = DashboardPlan(
         scenario=version, lab_T_R=lab.lab_T_R(),
         satellites=tuple(DashboardSatellite(s.id, _v3(s.size_m), s.robot, s.sensor, _v3(s.position_m),
                                             _q4(s.orientation_xyzw)) for s in scenario.satellite),
         robots=tuple(DashboardRobot(r.id, lab.lab_T_base(r.id), lab.flange_T_com(r.id),
-                                    tuple(lab.robot_by_id(r.id).q_seed_rad), _solver_plan(scenario, r.id).gains)
+                                    tuple(lab.robot_by_id(r.id).q_seed_rad), _solver_plan(scenario, r.id).gains,
+                                    _robot_backend(scenario, r.id, ov), r.approach_speed_fraction)
                      for r in scenario.robot if r.id in {x.id for x in lab.robot}),
         sensors=tuple(x.id for x in scenario.sensor),
     )

@@ -1,16 +1,21 @@
-"""`orbitemu ftsensor --id SENSOR`: one F/T sensor (sim or ATI Net CAN) as a Zenoh service."""
+"""`orbitemu ftsensor --id SENSOR`: one F/T sensor (sim, ATI Net CAN, or the UR10e's built-in sensor over RTDE) as
+a Zenoh service."""
 
 from __future__ import annotations
 
 import argparse
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
-from services.ftsensor.node import CanBackend, FtSensorNode, SimBackend
+from services.ftsensor.node import CanBackend, FtSensorNode, SensorBackend, SimBackend
 from services.interfaces.keys import Keys
 from services.interfaces.lab import LabSensor
 from services.plan import Overrides, SensorPlan, load_plan
 from services.runtime.service import ServiceConfig, run_node_service
 from services.runtime.zenoh_bus import ZenohBus
+
+if TYPE_CHECKING:
+    from services.ftsensor.ur_backend import UrFtBackend
 
 
 def can_backend(cal: LabSensor, emulate: bool, physics: SimBackend) -> CanBackend:
@@ -38,10 +43,12 @@ def can_backend(cal: LabSensor, emulate: bool, physics: SimBackend) -> CanBacken
     return CanBackend(driver, emulator, physics if emulate else None)
 
 
-def backend_factory(plan: SensorPlan) -> Callable[[SimBackend], SimBackend | CanBackend] | None:
+def backend_factory(plan: SensorPlan) -> Callable[[SimBackend], SensorBackend] | None:
     """The backend the plan chose, as a factory of the node's simulated physics (None: the simulation itself)."""
     if plan.backend == "sim":
         return None
+    if plan.backend == "ur":
+        return ur_factory(plan)
     cal = plan.can
     if cal is None:
         raise ValueError(f"sensor {plan.sensor_id}: backend {plan.backend} needs the sensor in the lab file")
@@ -72,8 +79,29 @@ def _make(bus: ZenohBus, cfg: ServiceConfig, args: argparse.Namespace) -> FtSens
     return FtSensorNode(bus, Keys(cfg.key_prefix), sensor, backend_factory(sensor))
 
 
+def ur_factory(plan: SensorPlan) -> Callable[[SimBackend], UrFtBackend]:
+    """The robot's built-in F/T sensor over RTDE (`services.ftsensor.ur_backend`), configured from the plan (the
+    robot's RTDE link, the lab's sensor entry and tool chain)."""
+    from services.core.frames import pose_of_se3
+    from services.ftsensor.ur_backend import UrFtBackend, UrFtParams
+
+    cal, link = plan.can, plan.ur_rtde
+    if cal is None or link is None:
+        raise ValueError(f"sensor {plan.sensor_id}: backend ur needs the sensor and its robot in the lab file")
+    params = UrFtParams(host=link.host, frequency_hz=link.frequency_hz, source=cal.ur_source,
+                        force_range_n=cal.ur_force_range_n, torque_range_nm=cal.ur_torque_range_nm,
+                        stale_after_s=cal.ur_stale_after_s, payload_mass_kg=plan.payload_mass_kg)
+    sensor_T_com, flange_T_sensor = pose_of_se3(plan.sensor_T_com), pose_of_se3(plan.flange_T_sensor)
+
+    def factory(_sim: SimBackend) -> UrFtBackend:
+        return UrFtBackend(params, sensor_T_com, flange_T_sensor)
+
+    return factory
+
+
 def _extra(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--backend", default="", choices=["", "sim", "can"], help="sensor backend (default: scenario's)")
+    p.add_argument("--backend", default="", choices=["", "sim", "can", "ur"],
+                   help="sensor backend (default: scenario's; ur = the robot's built-in sensor over RTDE)")
     p.add_argument("--can-emulator", action="store_true",
                    help="with --backend can: talk CAN to the in-process ATI device emulator on a virtual bus "
                         "(it feels the simulated contact physics and the scripted pushes) instead of the lab's bus; "
