@@ -60,6 +60,9 @@ def sample(typ: type[msgspec.Struct]) -> msgspec.Struct:
         m.SensorCommandReply: lambda: m.SensorCommandReply(ok=False, message="no"),
         m.PlanRequest: lambda: m.PlanRequest(op="load", scenario="collision"),
         m.PlanReply: lambda: m.PlanReply(ok=True, service="ods", id="ods", scenario="c", scenario_hash="0123"),
+        m.ApproachRequest: lambda: m.ApproachRequest(op="start", speed_fraction=0.2),
+        m.ApproachReply: lambda: m.ApproachReply(ok=True, state="approaching", message="m", progress=0.5,
+                                                 duration_s=4.0, distance_m=0.1),
     }[typ]()
 
 
