@@ -93,12 +93,17 @@ def test_who_applies_the_push_is_decided_once(tmp_path: Path) -> None:
     it and the ODS does not. A sim sensor always feels it. The two blocks' plans always agree."""
     can = write_scenario(tmp_path, "can")
     sim = write_scenario(tmp_path, "sim")
+    ur = write_scenario(tmp_path, "ur")
     cases = {
         ("can", "live"): (load_plan(can), "ods"),
         ("can", "simulate"): (load_plan(can, overrides=Overrides(simulate=True)), "sensor"),
         ("can", "emulator"): (load_plan(can, overrides=Overrides(sensor_backend={"ft_1": "can_emulator"})), "sensor"),
         ("sim", "live"): (load_plan(sim), "sensor"),
         ("sim", "forced can"): (load_plan(sim, overrides=Overrides(sensor_backend={"ft_1": "can"})), "ods"),
+        # the UR10e's built-in sensor feels only the real world: the ODS applies the scripted push
+        ("ur", "live"): (load_plan(ur), "ods"),
+        ("ur", "simulate"): (load_plan(ur, overrides=Overrides(simulate=True)), "sensor"),
+        ("sim", "forced ur"): (load_plan(sim, overrides=Overrides(sensor_backend={"ft_1": "ur"})), "ods"),
     }
     for case, (plan, applier) in cases.items():
         sat = plan.ods.satellites[0]
@@ -108,6 +113,40 @@ def test_who_applies_the_push_is_decided_once(tmp_path: Path) -> None:
         assert (len(sensor_pushes) == 1) == (applier == "sensor"), case
     assert cases[("can", "simulate")][0].sensor("ft_1").backend == "sim"
     assert cases[("can", "live")][0].sensor("ft_1").backend == "can"
+    assert cases[("ur", "simulate")][0].sensor("ft_1").backend == "sim"
+    assert cases[("ur", "live")][0].sensor("ft_1").backend == "ur"
+
+
+def test_ur_sensor_initial_pose_and_approach_flow_through_the_plan(tmp_path: Path) -> None:
+    """Backend `ur` (source tcp): the robot already removed the payload's weight, so the processing removes it no
+    second time, and the sensor plan carries the robot's RTDE link; `initial_pose`, the robot's backend and box
+    reach the ODS plan (a real arm is watched, a simulated one only when it gives an initial pose);
+    `approach_speed_fraction` reaches the controller and the dashboard."""
+    text = write_scenario(tmp_path, "ur").read_text()
+    text = text.replace('sensor = "ft_1"\n', 'sensor = "ft_1"\ninitial_pose = "robot_tcp"\n', 1)
+    text = text.replace('id = "robot_1"\n', 'id = "robot_1"\nbackend = "ur_rtde"\napproach_speed_fraction = 0.25\n', 1)
+    path = tmp_path / "ur_tcp.toml"
+    path.write_text(text)
+    live, simulated = load_plan(path), load_plan(path, overrides=Overrides(simulate=True))
+    sp = live.sensor("ft_1")
+    assert sp.backend == "ur" and sp.processing.payload_mass_kg == 0.0
+    assert sp.ur_rtde is not None and sp.ur_rtde == live.controller("robot_1").ur_rtde
+    assert sp.payload_mass_kg > 0.0  # the lab's identified payload, which the robot's own setting must match
+    assert simulated.sensor("ft_1").processing.payload_mass_kg == sp.payload_mass_kg  # a sim sensor compensates
+    assert simulated.sensor("ft_1").ur_rtde is None
+    for plan, backend in ((live, "ur_rtde"), (simulated, "sim")):
+        sat = plan.ods.satellites[0]
+        assert (sat.initial_pose, sat.robot_backend) == ("robot_tcp", backend)
+        assert sat.workspace_m == (plan.controller("robot_1").control.workspace_min_m,
+                                   plan.controller("robot_1").control.workspace_max_m)
+        assert plan.ods.robot_tcp_satellites == [("sat1", "robot_1")]
+        assert plan.ods.watched_robots == ["robot_1"]
+        assert plan.controller("robot_1").approach_speed_fraction == 0.25
+        assert plan.dashboard.robots[0].backend == backend
+        assert plan.dashboard.robots[0].approach_speed_fraction == 0.25
+    plain = load_plan(write_scenario(tmp_path, "sim"), overrides=Overrides(simulate=True))
+    assert plain.ods.watched_robots == []  # a simulated robot giving no initial pose: no robot states decoded
+    assert plain.controller("robot_1").approach_speed_fraction == 0.1
 
 
 def test_defaults_come_from_the_cores() -> None:

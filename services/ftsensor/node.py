@@ -22,7 +22,7 @@ import math
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, TypeVar
+from typing import TYPE_CHECKING, Protocol, TypeVar
 
 import numpy as np
 import pinocchio as pin
@@ -178,6 +178,20 @@ class CanBackend:
             bus.shutdown()
 
 
+class SensorBackend(Protocol):
+    """What the node reads: `SimBackend`, `CanBackend`, or the robot's built-in sensor (`ur_backend.UrFtBackend`)."""
+
+    name: str
+
+    def read(self, now_s: float, world: SensedWorld | None) -> RawSample:
+        """One raw reading in sensor axes (faulty if anything is off)."""
+        ...
+
+    def close(self) -> None:
+        """Release the hardware."""
+        ...
+
+
 class FtSensorNode(Node):
     """One F/T sensor: reading, processing, raw + contact wrench publishing, tare/clear/push commands."""
 
@@ -188,7 +202,7 @@ class FtSensorNode(Node):
         bus: Bus,
         keys: Keys,
         plan: SensorPlan,
-        backend_factory: Callable[[SimBackend], SimBackend | CanBackend] | None = None,
+        backend_factory: Callable[[SimBackend], SensorBackend] | None = None,
         loader: PlanLoader | None = None,
     ) -> None:
         """`backend_factory(sim)`: the backend to read (default: the simulated physics `sim` itself);
@@ -214,7 +228,7 @@ class FtSensorNode(Node):
                                         "feels_pushes": bool(plan.pushes)})
 
     def _configure(self, plan: SensorPlan,
-                   backend_factory: Callable[[SimBackend], SimBackend | CanBackend] | None = None) -> None:
+                   backend_factory: Callable[[SimBackend], SensorBackend] | None = None) -> None:
         """Everything that follows from the plan; the backend is made on the first call and keeps its hardware
         afterwards (only the simulated physics it feels is replaced)."""
         bus, keys, sensor_id = self.bus, self.keys, self.ident
@@ -235,14 +249,18 @@ class FtSensorNode(Node):
         self._com_T_sensor = pose_of_se3(self.com_T_sensor)
         self.pose_source = plan.contact.pose_source
         sim = SimBackend(SimSensor(plan.sim, rng_seed=plan.rng_seed), self.sensor_T_com, self.lab_T_R)
-        old: SimBackend | CanBackend | None = getattr(self, "backend", None)
+        old: SensorBackend | None = getattr(self, "backend", None)
         if old is None:
-            self.backend = backend_factory(sim) if backend_factory is not None else sim
+            self.backend: SensorBackend = backend_factory(sim) if backend_factory is not None else sim
         elif isinstance(old, CanBackend):
             if old.physics is not None:
                 old.physics = sim
-        else:
+        elif isinstance(old, SimBackend):
             self.backend = sim
+        # any other backend is hardware that feels nothing simulated (`ur`): it is kept as it is
+        if getattr(self.backend, "payload_compensated", False) and plan.processing.payload_mass_kg != 0.0:
+            raise ValueError(f"sensor {sensor_id}: the backend's readings come payload-compensated by the robot, "
+                             "but the plan compensates the payload again (plan and backend disagree)")
         self.processor = WrenchProcessor(plan.processing)
         self.processor.start_tare()
         # the scripted pushes this sensor feels (scenario time), if the plan gave them to it (else the ODS's)

@@ -17,6 +17,7 @@ node's `loader` (the same lab and overrides it was started with).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Sequence
 from concurrent.futures import Future
@@ -42,6 +43,7 @@ from services.interfaces.messages import (
 )
 from services.ods.engine import OdsEngine
 from services.ods.forces import external_forces
+from services.ods.initial_pose import take_initial_poses, tcp_pose_R
 from services.plan import OdsPlan, RunPlan, ScenarioVersion
 from services.reload import PlanLoader, PlanServer, serve_plan
 from services.runtime.bus import Bus, Inbox, Latest, Publisher
@@ -93,6 +95,7 @@ class OdsNode(Node):
         self._inboxes: dict[str, Inbox[ContactWrench]] = {}
         self._all_inboxes: dict[str, Inbox[ContactWrench]] = {}
         self._pubs: dict[str, Publisher] = {}
+        self._robot_states: dict[str, Latest[RobotState]] = {}
         self.pause_reason = ""
         #: Start by itself once every peer is alive (`orbitemu ods --start`).
         self.autostart = False
@@ -145,6 +148,7 @@ class OdsNode(Node):
         self._robots()  # the robots' states (their re-convergence on resume)
         #: a recorded run (`orbitemu up --record`) also needs a live recorder: gates start/resume, lost → pause
         self.extra_peers: list[Peer] = [Peer("recorder", "recorder")] if plan.require_recorder else []
+        self._load_robot_watch(plan)
         self.run_state = "loaded"
         self.pause_reason = ""
         self._steps_done = 0
@@ -213,8 +217,15 @@ class OdsNode(Node):
             missing = self.missing_peers()
             if missing:
                 return self._reply(False, f"cannot {cmd}: not alive: {', '.join(missing)}")
+            holding = self.robot_holds(starting=cmd == "start")
+            if holding:
+                return self._reply(False, f"cannot {cmd}: {'; '.join(holding)}")
             if self.run_state == "stopped":
                 self._reset()
+            if cmd == "start" and self._steps_done == 0:
+                problems = self._take_initial_poses()
+                if problems:
+                    return self._reply(False, "cannot start: initial pose from the robot: " + "; ".join(problems))
             if cmd == "resume" and self._begin_reconvergence(now):
                 return self._reply(True, "re-converging the robots onto the paused targets; the scenario runs once "
                                    "they are there")
@@ -270,7 +281,6 @@ class OdsNode(Node):
         self.estop_engaged = False
         self._recalled_estop: EStop | None = None  # the lab's e-stop as the peers knew it at start
         serve_estop_latch(self.bus, self.keys, "ods", self.ident, self.last_estop)
-        self._robot_states: dict[str, Latest[RobotState]] = {}
         self._resume_ns = 0
         self.reconvergences = 0
         self.estop_freeze_lag_s = 0.0  # see `_follow_estop`
@@ -408,6 +418,10 @@ class OdsNode(Node):
             if missing and self.plan.pause_on_peer_loss:
                 self.lost_peer_events += 1
                 self._pause(f"lost {', '.join(missing)}")
+            elif self._watched_robots:
+                holding = self.robot_holds()
+                if holding:
+                    self._pause("; ".join(holding))
         for sat_id, inbox in self._inboxes.items():
             i = self._sat_index[sat_id]
             for rec in inbox.drain():
@@ -491,7 +505,10 @@ class OdsNode(Node):
         forces, torques = self._applied_f.tolist(), self._applied_t.tolist()
         rows = self.engine.rows()
         lin_acc, ang_acc = self._accelerations(time_s, rows)
+        mirrored = self._mirrored_poses(now_ns) if self._tcp_sats and self.run_state == "loaded" else {}
         for i, (sat_id, (p, v, q, w)) in enumerate(zip(self.engine.ids, rows, strict=True)):
+            if sat_id in mirrored:
+                p, q = mirrored[sat_id]
             msg = SatelliteState(
                 timestamp=stamp,
                 sat_id=sat_id,
@@ -518,6 +535,61 @@ class OdsNode(Node):
         est, inv_m = self._acc_est, self._acc_inv_m
         fm = [[c * k for c in f] for f, k in zip(self._applied_f.tolist(), inv_m, strict=True)]
         return est.update(time_s, [r[0] for r in rows], [r[1] for r in rows], [r[3] for r in rows], fm)
+
+    # ---- robots: their modes and their TCPs as initial poses (issue 16) ------------------------------------------
+    def _load_robot_watch(self, plan: OdsPlan) -> None:
+        """Follow the robot states of the plan's watched robots (real arms' modes; TCPs of `robot_tcp` satellites)."""
+        self._tcp_sats = plan.robot_tcp_satellites
+        self._watched_robots = plan.watched_robots
+        for robot in self._watched_robots:
+            if robot not in self._robot_states:
+                self._robot_states[robot] = self.bus.latest(self.keys.robot_state(robot), RobotState)
+
+    def _robot_entry(self, robot: str, now_ns: int) -> tuple[RobotState, float] | None:
+        rec = self._robot_states[robot].get()
+        return None if rec is None else (rec.msg, (now_ns - rec.recv_ns) * 1e-9)
+
+    def robot_holds(self, starting: bool = False) -> list[str]:
+        """Robots that hold for a reason the scenario must not run through: a robot mode other than normal (a
+        protective stop, an e-stop, reduced mode, a lost RTDE link), and at start an arm away from its start pose."""
+        out = []
+        blocking = ("robot_mode", "approach_required", "approaching") if starting else ("robot_mode",)
+        now = self.bus.clock.now_ns()
+        for robot in self._watched_robots:
+            entry = self._robot_entry(robot, now)
+            if entry is None or entry[1] > 1.0:
+                continue  # no state: the liveliness check speaks for a missing controller
+            st = entry[0]
+            if st.hold_reason in blocking:
+                what = st.robot_mode if st.hold_reason == "robot_mode" else st.hold_reason.replace("_", " ")
+                out.append(f"robot {robot}: {what}")
+        return out
+
+    def _take_initial_poses(self) -> list[str]:
+        """Rebuild the engine with the robots' TCP poses as the initial poses of `robot_tcp` satellites."""
+        if not self._tcp_sats:
+            return []
+        now = self.bus.clock.now_ns()
+        poses, problems = take_initial_poses(self.plan, {r: self._robot_entry(r, now) for _, r in self._tcp_sats})
+        if problems:
+            log.warning("initial pose from the robots refused", extra={"problems": problems})
+            return problems
+        specs = [dataclasses.replace(sp, position_m=poses[sp.id][0], orientation_xyzw=poses[sp.id][1])
+                 if sp.id in poses else sp for sp in self.plan.specs]
+        self.engine = OdsEngine(specs, self.omega, self.plan.step_s)
+        log.info("initial poses from the robots' TCPs",
+                 extra={k: [round(x, 6) for x in (*v[0].tolist(), *v[1].tolist())] for k, v in poses.items()})
+        return []
+
+    def _mirrored_poses(self, now_ns: int) -> dict[str, tuple[list[float], list[float]]]:
+        """Before the start, a `robot_tcp` satellite is where its robot's TCP is (so nothing pulls the arm away)."""
+        out = {}
+        for sat_id, robot in self._tcp_sats:
+            entry = self._robot_entry(robot, now_ns)
+            if entry is not None and entry[1] <= 0.5:
+                p, q = tcp_pose_R(entry[0])
+                out[sat_id] = (p.tolist(), q.tolist())
+        return out
 
     def status(self) -> tuple[str, str, dict[str, float | int | str | bool]]:
         """Run state, pause reason, scenario time and wrench-input counters."""
