@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "dashboard": ("dashboard.app", "main", "the operator dashboard (viser, in the browser)"),
     "track": ("services.controller.track", "track_main", "track a TCP trajectory CSV offline with the sim robot"),
     "ctl": ("services.ctl", "main", "send a command to a running scenario (start, pause, estop, gains...)"),
+    "sweep": ("services.sweep", "main", "run a grid of simulate runs in parallel, one table of their metrics"),
 }
 
 
