@@ -206,7 +206,8 @@ def simulate(
             sim.bus.taps.append(writer.write_msg)
         t0 = time.perf_counter()
         try:
-            sim.run(duration, progress=ProgressBar(progress))
+            # duration is scenario time; a time-scaled scenario ([ods] time_scale k) runs it in 1/k of the clock
+            sim.run(duration / scenario.ods.time_scale, progress=ProgressBar(progress))
         finally:
             sim.close()
         e_expected = scenario.contact.restitution if len(scenario.satellite) > 1 else None

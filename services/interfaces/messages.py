@@ -133,6 +133,9 @@ class SatelliteState(msgspec.Struct, frozen=True, gc=False):
     wrench_stale: bool = False
     wrench_stamp: Time | None = None
     frame_id: str = "R"
+    #: `[ods] time_scale`: scenario seconds per wall second. With k ≠ 1 `twist` is the lab rate (scenario rate
+    #: × k: what the mockup must move at), `scenario_time_s` stays scenario time.
+    time_scale: float = 1.0
 
 
 class ContactWrench(msgspec.Struct, frozen=True, gc=False):

@@ -22,6 +22,8 @@ Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
 
 SCENARIO_DIR = Path(__file__).resolve().parents[2] / "scenarios"
+#: Most ODS integration steps one loop tick may take in a time-scaled run (its catch-up bound is 200).
+MAX_SCALED_STEPS_PER_TICK = 100
 
 
 def _finite(key: str, values: tuple[float, ...]) -> None:
@@ -60,12 +62,20 @@ class Ods(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     torque_scale: NonNeg = 0.0005
     wrench_timeout_s: Pos = 0.05
     pause_on_peer_loss: bool = True
+    #: Scenario seconds per wall (bus) second (docs/scenarios.md): k > 1 shows slow orbital motion (a
+    #: gravity-gradient libration, Ω ≈ 1e-3 rad/s) k times faster; contact-free scenarios only (Scenario checks).
+    time_scale: Annotated[float, msgspec.Meta(gt=0, le=1000)] = 1.0
 
     def __post_init__(self) -> None:
         steps = 1.0 / (self.loop_hz * self.step_s)
         if abs(steps - round(steps)) > 1e-6 or round(steps) < 1:
             raise ValueError(
                 f"loop_hz: 1/(loop_hz*step_s) must be a whole number of steps per loop tick (got {steps:.4g})"
+            )
+        if self.time_scale != 1.0 and steps * self.time_scale > MAX_SCALED_STEPS_PER_TICK:
+            raise ValueError(
+                f"time_scale: {self.time_scale:g} x {steps:.4g} steps per loop tick = {steps * self.time_scale:.4g} "
+                f"steps per tick, at most {MAX_SCALED_STEPS_PER_TICK} (raise step_s or lower time_scale)"
             )
 
 
@@ -262,6 +272,22 @@ class Scenario(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
                 if sat.sensor in used_s:
                     raise ValueError(f"satellite: sensor {sat.sensor!r} is used by more than one satellite")
                 used_s.add(sat.sensor)
+        self._check_time_scale()
+
+    def _check_time_scale(self) -> None:
+        """`[ods] time_scale` ≠ 1 only without forces: a measured force cannot be time-scaled honestly (a
+        mockup's contact lasts its real milliseconds, the robots cannot move k times faster into it)."""
+        k = self.ods.time_scale
+        if k == 1.0:
+            return
+        why = [f"satellite[{i}].sensor = {s.sensor!r} (contact and pushes are measured forces)"
+               for i, s in enumerate(self.satellite) if s.sensor]
+        why += [f"satellite[{i}].push (scripted pushes are forces)" for i, s in enumerate(self.satellite) if s.push]
+        if self.sensor and not why:
+            why.append(f"sensor[0] = {self.sensor[0].id!r} (an F/T sensor measures forces)")
+        if why:
+            raise ValueError(f"ods.time_scale: {k:g} is only for contact-free scenarios (no sensors, contact or "
+                             f"pushes); this one has {'; '.join(why)}. Remove them or set ods.time_scale = 1")
 
     # ---- lookups ------------------------------------------------------------------------------------------
     def satellite_of_robot(self, robot_id: str) -> Satellite:

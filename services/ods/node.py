@@ -106,6 +106,7 @@ class OdsNode(Node):
         self.step_ns = round(ods.step_s * 1e9)
         self.steps_per_tick = max(1, round(1.0 / (ods.loop_hz * ods.step_s)))
         self.omega = mean_motion(scenario.orbit.altitude_m)
+        self.time_scale = float(ods.time_scale)  # scenario seconds per bus second (contact-free scenarios only)
         self.engine = OdsEngine(satellite_specs(scenario), self.omega, ods.step_s)
         n = len(scenario.satellite)
         self.wrenches = WrenchInput(n, ods.wrench_timeout_s, ods.force_scale, ods.torque_scale)
@@ -196,7 +197,7 @@ class OdsNode(Node):
             if self.run_state == "stopped":
                 self._reset()
             # scenario time continues from where it is: origin so that origin + steps·step = now
-            self._origin_ns = now - self._steps_done * self.step_ns
+            self._origin_ns = now - self._bus_ns(self._steps_done * self.step_ns)
             self.run_state, self.pause_reason = "running", ""
             log.info("scenario %s", "started" if cmd == "start" else "resumed",
                      extra={"scenario_time_s": self.engine.time_s})
@@ -272,11 +273,11 @@ class OdsNode(Node):
         if np.count_nonzero(force) or np.count_nonzero(torque):  # = .any(), without its Python wrapper
             self._last_active_ns = now_ns
         if self.run_state == "running" and self._origin_ns is not None:
-            target = (now_ns - self._origin_ns) // self.step_ns
+            target = self._scenario_ns(now_ns - self._origin_ns) // self.step_ns
             todo = int(target - self._steps_done)
             if todo > MAX_CATCHUP_STEPS:
                 self.slipped_steps += todo - MAX_CATCHUP_STEPS
-                self._origin_ns += (todo - MAX_CATCHUP_STEPS) * self.step_ns
+                self._origin_ns += self._bus_ns((todo - MAX_CATCHUP_STEPS) * self.step_ns)
                 todo = MAX_CATCHUP_STEPS
             step_s = self.scenario.ods.step_s
             n_sats = len(self._applied_f)
@@ -306,6 +307,14 @@ class OdsNode(Node):
             period = round(1e9 / self.scenario.ods.publish_hz)
             self._next_pub_ns = (now_ns // period + 1) * period
 
+    def _scenario_ns(self, bus_ns: int) -> int:
+        """Scenario time elapsed in `bus_ns` of bus time (`[ods] time_scale` k: k times as much)."""
+        return bus_ns if self.time_scale == 1.0 else round(bus_ns * self.time_scale)
+
+    def _bus_ns(self, scenario_ns: int) -> int:
+        """Bus time in which `scenario_ns` of scenario time elapse (the inverse of `_scenario_ns`)."""
+        return scenario_ns if self.time_scale == 1.0 else round(scenario_ns / self.time_scale)
+
     def _must_wait_for_packet(self, t0: float, now_ns: int) -> bool:
         """During an emulated contact, hold the integration at t0 until the next packet arrived (bounded).
 
@@ -324,7 +333,7 @@ class OdsNode(Node):
             self._wait_since_ns = now_ns
         if now_ns - self._wait_since_ns <= PACKET_WAIT_S * 1e9:
             # the scenario clock stands still: scenario time "now" stays the step reached (no catch-up later)
-            self._origin_ns = now_ns - self._steps_done * self.step_ns
+            self._origin_ns = now_ns - self._bus_ns(self._steps_done * self.step_ns)
             return True
         self.packet_timeouts += 1
         late = [self.engine.ids[i] for i in waiting]
@@ -336,7 +345,10 @@ class OdsNode(Node):
         stamp = Time.from_ns(now_ns)
         time_s = self.engine.time_s
         forces, torques = self._applied_f.tolist(), self._applied_t.tolist()
+        k = self.time_scale
         for i, (sat_id, (p, v, q, w)) in enumerate(zip(self.engine.ids, self.engine.rows(), strict=True)):
+            if k != 1.0:  # a time-scaled run: the rates the mockups move at in the lab (per wall second)
+                v, w = [x * k for x in v], [x * k for x in w]
             msg = SatelliteState(
                 timestamp=stamp,
                 sat_id=sat_id,
@@ -347,6 +359,7 @@ class OdsNode(Node):
                 applied_wrench=Wrench(force=Vector3(*forces[i]), torque=Vector3(*torques[i])),
                 wrench_stale=bool(self._stale[i]),
                 wrench_stamp=self._wrench_stamp[i],
+                time_scale=k,
             )
             self._pubs[sat_id].put(msg)  # type: ignore[attr-defined]
 
@@ -358,6 +371,8 @@ class OdsNode(Node):
             "slipped_steps": self.slipped_steps,
             "pause_reason": self.pause_reason,
         }
+        if self.time_scale != 1.0:
+            details["time_scale"] = self.time_scale
         details.update({f"wrench_rejected_{k}": v for k, v in self.wrenches.rejected.items() if v})
         details["wrench_accepted"] = self.wrenches.accepted
         details["contact_packets"] = self.packets.applied
