@@ -202,6 +202,10 @@ def simulate(
     try:
         sim = Simulation(scenario, lab, seed=seed, key_prefix=key_prefix, scenario_name=scenario_name)
         sim.bus.taps.append(collected.add)
+        from services.recorder.docking_metrics import CaptureLog
+
+        captures = CaptureLog()  # docking: the pairs latched into a stack (the sweep's `captured`)
+        sim.bus.taps.append(captures.add)
         if writer is not None:
             sim.bus.taps.append(writer.write_msg)
         t0 = time.perf_counter()
@@ -228,7 +232,7 @@ def simulate(
         "wall_s": round(wall, 3),
         "speed_x": round((duration + WARMUP_S) / wall, 2) if wall > 0 else float("inf"),
         "messages": collected.count,
-        "metrics": metrics.to_dict(),
+        "metrics": {**metrics.to_dict(), "captures": captures.captures()},
     }
     return summary
 

@@ -137,3 +137,15 @@ def test_same_point_again_gives_identical_metrics(grid: Path, tmp_path: Path) ->
     assert {k: a[k] for k in ("restitution", "impulse_ns", "peak_force_n", "tracking_pos_rms_m")} == \
            {k: b[k] for k in ("restitution", "impulse_ns", "peak_force_n", "tracking_pos_rms_m")}
     assert isinstance(load_scenario(out / "points" / "point_0000.toml"), Scenario)
+
+
+def test_sweep_of_docking_approach_speed_reports_capture(tmp_path: Path) -> None:
+    """Closing at 0.02 m/s is inside the docking envelope (≤ 0.03 m/s): captured; at 0.04 m/s it is not."""
+    out = tmp_path / "dock"
+    rc = main(["docking", "--set", "satellite[sat1].velocity_mps[0]=-0.01,-0.02",
+               "--with", "satellite[sat2].velocity_mps[0]=0.01,0.02", "--jobs", "2", "--duration", "6",
+               "--out", str(out), "--no-record", "--metric", "captured"])
+    assert rc == 0
+    rows = read_table(out / "sweep.csv")
+    assert [r["captured"] for r in rows] == ["yes", "no"]
+    assert (out / "captured.png").stat().st_size > 0

@@ -136,6 +136,8 @@ class SatelliteState(msgspec.Struct, frozen=True, gc=False):
     #: `[ods] time_scale`: scenario seconds per wall second. With k ≠ 1 `twist` is the lab rate (scenario rate
     #: × k: what the mockup must move at), `scenario_time_s` stays scenario time.
     time_scale: float = 1.0
+    #: Docking: the id of the satellite this one is latched to in a rigid stack ("" while free).
+    docked_with: str = ""
 
 
 class ContactWrench(msgspec.Struct, frozen=True, gc=False):

@@ -92,6 +92,28 @@ class Push(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
         _finite("torque_nm", self.torque_nm)
 
 
+class Docking(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """`[satellite.docking]`: a docking port on the body and its capture envelope (docs/scenarios.md).
+
+    Two satellites with ports latch into one rigid stack when their ports meet (axial gap ≤ capture_distance_m)
+    inside the envelope of both (the stricter limits); outside it they touch as mockups do (the contact model)."""
+
+    port_position_m: Vec3 = (0.0, 0.0, 0.0)  # port point in body axes, from the COM [m]
+    port_axis: Vec3 = (1.0, 0.0, 0.0)  # outward unit axis of the port, body axes
+    capture_distance_m: Annotated[float, msgspec.Meta(gt=0, le=0.05)] = 0.001
+    max_relative_speed_mps: Pos = 0.03
+    max_lateral_m: Pos = 0.005
+    max_angle_rad: Annotated[float, msgspec.Meta(gt=0, le=math.pi)] = 0.035
+    latch: bool = True  # this port latches (a capture needs a latch on at least one of the two ports)
+
+    def __post_init__(self) -> None:
+        _finite("port_position_m", self.port_position_m)
+        _finite("port_axis", self.port_axis)
+        n = math.sqrt(sum(v * v for v in self.port_axis))
+        if abs(n - 1.0) > 1e-6:
+            raise ValueError(f"port_axis: must be a unit vector (norm is {n:.6g}, allowed 1 ± 1e-6)")
+
+
 class Satellite(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """`[[satellite]]`: one satellite, its body, initial state in R, and the hardware that emulates it."""
 
@@ -106,6 +128,7 @@ class Satellite(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     robot: str = ""
     sensor: str = ""
     push: list[Push] = msgspec.field(default_factory=list)
+    docking: Docking | None = None
 
     def __post_init__(self) -> None:
         try:
@@ -283,6 +306,8 @@ class Scenario(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
         why = [f"satellite[{i}].sensor = {s.sensor!r} (contact and pushes are measured forces)"
                for i, s in enumerate(self.satellite) if s.sensor]
         why += [f"satellite[{i}].push (scripted pushes are forces)" for i, s in enumerate(self.satellite) if s.push]
+        why += [f"satellite[{i}].docking (a docking port makes contact)" for i, s in enumerate(self.satellite)
+                if s.docking is not None]
         if self.sensor and not why:
             why.append(f"sensor[0] = {self.sensor[0].id!r} (an F/T sensor measures forces)")
         if why:

@@ -34,7 +34,8 @@ from services.interfaces.messages import (
     Wrench,
 )
 from services.interfaces.scenario import Scenario, load_scenario
-from services.ods.engine import OdsEngine, SatelliteSpec
+from services.ods.docking_engine import make_engine
+from services.ods.engine import SatelliteSpec
 from services.ods.wrench_input import ContactPackets, Push, PushSchedule, WrenchInput
 from services.runtime.bus import Bus, Inbox
 from services.runtime.service import Node, arrived_this_period
@@ -107,7 +108,7 @@ class OdsNode(Node):
         self.steps_per_tick = max(1, round(1.0 / (ods.loop_hz * ods.step_s)))
         self.omega = mean_motion(scenario.orbit.altitude_m)
         self.time_scale = float(ods.time_scale)  # scenario seconds per bus second (contact-free scenarios only)
-        self.engine = OdsEngine(satellite_specs(scenario), self.omega, ods.step_s)
+        self.engine = make_engine(scenario, satellite_specs(scenario), self.omega, ods.step_s)  # docking: a stack
         n = len(scenario.satellite)
         self.wrenches = WrenchInput(n, ods.wrench_timeout_s, ods.force_scale, ods.torque_scale)
         self.packets = ContactPackets(n, ods.force_scale, ods.torque_scale)
@@ -323,7 +324,9 @@ class OdsNode(Node):
         scenario clock stands still (its origin is re-based on every waiting tick), so a late packet never leads to
         a catch-up jump of the satellites; past `PACKET_WAIT_S` the scenario pauses.
         """
-        waiting = [i for i, c in enumerate(self._in_contact) if c and not self.packets.queued(i)]
+        partner = getattr(self.engine, "partner_of", None)  # docked members: their mutual contact is internal
+        waiting = [i for i, c in enumerate(self._in_contact)
+                   if c and not self.packets.queued(i) and not (partner is not None and partner(i))]
         if not waiting:
             if self._wait_since_ns is not None:  # the packet came
                 self.contact_wait_s += (now_ns - self._wait_since_ns) * 1e-9
@@ -346,6 +349,7 @@ class OdsNode(Node):
         time_s = self.engine.time_s
         forces, torques = self._applied_f.tolist(), self._applied_t.tolist()
         k = self.time_scale
+        partner = getattr(self.engine, "partner_of", None)  # docking: the satellite each one is latched to
         for i, (sat_id, (p, v, q, w)) in enumerate(zip(self.engine.ids, self.engine.rows(), strict=True)):
             if k != 1.0:  # a time-scaled run: the rates the mockups move at in the lab (per wall second)
                 v, w = [x * k for x in v], [x * k for x in w]
@@ -360,6 +364,7 @@ class OdsNode(Node):
                 wrench_stale=bool(self._stale[i]),
                 wrench_stamp=self._wrench_stamp[i],
                 time_scale=k,
+                docked_with=partner(i) if partner is not None else "",
             )
             self._pubs[sat_id].put(msg)  # type: ignore[attr-defined]
 
