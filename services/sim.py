@@ -198,11 +198,16 @@ def simulate(
     try:
         sim = Simulation(plan, key_prefix=key_prefix)
         sim.bus.taps.append(collected.add)
+        from services.recorder.docking_metrics import CaptureLog
+
+        captures = CaptureLog()  # docking: the pairs latched into a stack (the sweep's `captured`)
+        sim.bus.taps.append(captures.add)
         if writer is not None:
             sim.bus.taps.append(writer.write_msg)
         t0 = time.perf_counter()
         try:
-            sim.run(duration, progress=ProgressBar(progress))
+            # duration is scenario time; a time-scaled scenario ([ods] time_scale k) runs it in 1/k of the clock
+            sim.run(duration / plan.ods.time_scale, progress=ProgressBar(progress))
         finally:
             sim.close()
         metrics = compute_metrics(collected.inputs(), expected_restitution=plan.expected_restitution)
@@ -222,7 +227,7 @@ def simulate(
         "wall_s": round(wall, 3),
         "speed_x": round((duration + WARMUP_S) / wall, 2) if wall > 0 else float("inf"),
         "messages": collected.count,
-        "metrics": metrics.to_dict(),
+        "metrics": {**metrics.to_dict(), "captures": captures.captures()},
     }
     return summary
 

@@ -201,3 +201,33 @@ def test_live_sim_sensor_applies_the_push_once(tmp_path: Path) -> None:
         wait_until(lambda: t_scn() >= PUSH_T_S + PUSH_DUR_S + 0.2, 60, "past the push")
         msgs = tap.snapshot()
     assert_applied_once([m for k, m, _ in msgs if k == "emu/sat/sat1/state"])
+
+
+def test_docking_ports_time_scale_and_the_engine_are_plan_decisions() -> None:
+    """The ops scenario fields reach the ODS only through its plan: each satellite's docking port (the file's
+    numbers), the pair's envelope (the stricter limits of both ports), the engine choice, and `[ods]
+    time_scale`; the ODS node builds the engine the plan names."""
+    from services.interfaces.scenario import load_scenario
+    from services.ods.docking_engine import DockingEngine
+    from services.ods.engine import OdsEngine
+
+    sc = load_scenario("docking")
+    plan = load_plan("docking", overrides=Overrides(simulate=True))
+    for sat, s in zip(plan.ods.satellites, sc.satellite, strict=True):
+        assert s.docking is not None and sat.docking is not None
+        np.testing.assert_array_equal(sat.docking.port.position_body, s.docking.port_position_m)
+        np.testing.assert_array_equal(sat.docking.port.axis_body, s.docking.port_axis)
+        assert sat.docking.envelope.max_relative_speed_mps == s.docking.max_relative_speed_mps
+    (pair,) = plan.ods.dock_pairs
+    a, b = (s.docking for s in sc.satellite)
+    assert a is not None and b is not None
+    assert (pair.i, pair.j) == (0, 1) and pair.latch == (a.latch or b.latch)
+    assert pair.envelope.max_lateral_m == min(a.max_lateral_m, b.max_lateral_m)
+    assert pair.envelope.capture_distance_m == max(a.capture_distance_m, b.capture_distance_m)
+    assert plan.ods.engine == "docking" and plan.ods.time_scale == 1.0
+    clock = SimClock(0)
+    assert isinstance(OdsNode(LocalBus(clock), Keys("emu"), plan.ods).engine, DockingEngine)
+
+    gg = load_plan("gravity_gradient", overrides=Overrides(simulate=True))
+    assert gg.ods.engine == "free" and gg.ods.dock_pairs == () and gg.ods.time_scale == 100.0
+    assert type(OdsNode(LocalBus(SimClock(0)), Keys("emu"), gg.ods).engine) is OdsEngine

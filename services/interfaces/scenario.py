@@ -28,6 +28,8 @@ Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
 
 SCENARIO_DIR = Path(__file__).resolve().parents[2] / "scenarios"
+#: Most ODS integration steps one loop tick may take in a time-scaled run (its catch-up bound is 200).
+MAX_SCALED_STEPS_PER_TICK = 100
 
 
 def _finite(key: str, values: tuple[float, ...]) -> None:
@@ -66,6 +68,10 @@ class Ods(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     torque_scale: NonNeg = 0.0005
     wrench_timeout_s: Pos = 0.05
     pause_on_peer_loss: bool = True
+    #: Scenario seconds per wall (bus) second (docs/scenarios.md): k > 1 shows slow orbital motion (a
+    #: gravity-gradient libration, Ω ≈ 1e-3 rad/s) k times faster; contact-free scenarios only (`compile_plan`
+    #: refuses it otherwise).
+    time_scale: Annotated[float, msgspec.Meta(gt=0, le=1000)] = 1.0
 
     def __post_init__(self) -> None:
         steps = 1.0 / (self.loop_hz * self.step_s)
@@ -73,6 +79,33 @@ class Ods(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
             raise ValueError(
                 f"loop_hz: 1/(loop_hz*step_s) must be a whole number of steps per loop tick (got {steps:.4g})"
             )
+        if self.time_scale != 1.0 and steps * self.time_scale > MAX_SCALED_STEPS_PER_TICK:
+            raise ValueError(
+                f"time_scale: {self.time_scale:g} x {steps:.4g} steps per loop tick = {steps * self.time_scale:.4g} "
+                f"steps per tick, at most {MAX_SCALED_STEPS_PER_TICK} (raise step_s or lower time_scale)"
+            )
+
+
+class Docking(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """`[satellite.docking]`: a docking port on the body and its capture envelope (docs/scenarios.md).
+
+    Two satellites with ports latch into one rigid stack when their ports meet (axial gap ≤ capture_distance_m)
+    inside the envelope of both (the stricter limits); outside it they touch as mockups do (the contact model)."""
+
+    port_position_m: Vec3 = (0.0, 0.0, 0.0)  # port point in body axes, from the COM [m]
+    port_axis: Vec3 = (1.0, 0.0, 0.0)  # outward unit axis of the port, body axes
+    capture_distance_m: Annotated[float, msgspec.Meta(gt=0, le=0.05)] = 0.001
+    max_relative_speed_mps: Pos = 0.03
+    max_lateral_m: Pos = 0.005
+    max_angle_rad: Annotated[float, msgspec.Meta(gt=0, le=math.pi)] = 0.035
+    latch: bool = True  # this port latches (a capture needs a latch on at least one of the two ports)
+
+    def __post_init__(self) -> None:
+        _finite("port_position_m", self.port_position_m)
+        _finite("port_axis", self.port_axis)
+        n = math.sqrt(sum(v * v for v in self.port_axis))
+        if abs(n - 1.0) > 1e-6:
+            raise ValueError(f"port_axis: must be a unit vector (norm is {n:.6g}, allowed 1 ± 1e-6)")
 
 
 class Satellite(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -90,6 +123,7 @@ class Satellite(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     sensor: str = ""
     #: `[[satellite.push]]`: scripted external wrenches at the COM, R axes, scenario time (`services.core.push`)
     push: list[Push] = msgspec.field(default_factory=list)
+    docking: Docking | None = None
 
     def __post_init__(self) -> None:
         try:

@@ -170,17 +170,19 @@ class Deviation:
 def resimulate(rec: Recording, plan: RunPlan | None = None) -> dict[str, Deviation]:
     """Feed the recorded contact wrenches through the ODS engine and its force sources, compare with the recorded
     states. `plan`: the run plan (default: compiled from the recording's scenario and lab attachments)."""
-    from services.ods.engine import OdsEngine
+    from services.ods.docking_engine import DockingEngine, make_engine
     from services.ods.forces import external_forces
 
     rp = plan or rec.plan()
     if rp is None:
         raise ValueError("the recording has no scenario attachment: pass --scenario")
     ods = rp.ods
-    engine = OdsEngine(ods.specs, ods.omega_radps, ods.step_s)
+    engine = make_engine(ods.specs, ods.omega_radps, ods.step_s, ods.dock_pairs)  # as the ODS: docking too
     ids = list(engine.ids)
     n = len(ids)
     forces = external_forces(ods)
+    if isinstance(engine, DockingEngine):
+        forces.docked_with = engine.partner_of
     applied_f, applied_t = np.zeros((n, 3)), np.zeros((n, 3))
     t0 = rec.t0_ns
     # recorded running states: scenario time ↔ wall stamp, and the values to compare with
@@ -192,7 +194,9 @@ def resimulate(rec: Recording, plan: RunPlan | None = None) -> dict[str, Deviati
         for x in c.messages:
             if x.run_state == "running" and x.sat_id in rows:
                 p, v = x.pose.position, x.twist.linear
-                rows[x.sat_id].append((x.scenario_time_s, np.array([p.x, p.y, p.z]), np.array([v.x, v.y, v.z])))
+                k = x.time_scale or 1.0  # a time-scaled run publishes lab rates (scenario rate × k)
+                rows[x.sat_id].append((x.scenario_time_s, np.array([p.x, p.y, p.z]),
+                                       np.array([v.x, v.y, v.z]) / k))
                 sc_t.append(x.scenario_time_s)
                 wall_t.append((x.timestamp.to_ns() - t0) * 1e-9)
     if not sc_t:
