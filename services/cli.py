@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "ctl": ("services.ctl", "main", "send a command to a running scenario (start, pause, estop, gains...)"),
     "deploy": ("services.deploy.install", "main", "lab deployment: certificates, install on a computer, check it"),
     "identify": ("services.controller.identify", "main", "identify a robot's servo lag model into the lab file"),
+    "sweep": ("services.sweep", "main", "run a grid of simulate runs in parallel, one table of their metrics"),
 }
 
 

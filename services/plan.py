@@ -12,6 +12,10 @@ controller, each sensor, the recorder, the dashboard — built from the cores' o
   real CAN hardware) the ODS applies it itself. Never both (that was a double count);
 * where each contact comes from (`pose_source`: the sensors' contact from the ODS states, or from the robots'
   actual TCP poses);
+* `[ods] time_scale`: only for a scenario without forces (no sensor, push or docking port: a measured force
+  cannot be time-scaled honestly), refused here naming `ods.time_scale`;
+* the ODS's engine: with two or more docking ports the docking engine (capture into a rigid stack), else the
+  free bodies;
 * the loop phases of the node families on the shared time grid, and every default (the scenario struct
   carries only what the user wrote; an absent value takes the default of the core that uses it).
 
@@ -34,6 +38,7 @@ import pinocchio as pin
 from services.controller.core import ControllerParams
 from services.core.attitude import box_inertia
 from services.core.contact import ContactParams
+from services.core.docking import Envelope, Port
 from services.core.feedforward import ServoModel
 from services.core.ik import IKGains
 from services.core.ik_baselines import BaselineParams
@@ -44,6 +49,8 @@ from services.core.wrench import ProcessorConfig
 from services.ftsensor.sim_backend import SimSensorParams
 from services.interfaces.lab import Lab, LabSensor, ServoLag, UrRtde, load_lab, resolve_lab_path
 from services.interfaces.scenario import SCENARIO_DIR, Scenario, load_scenario, resolve_scenario_path
+from services.interfaces.tomlconfig import ConfigError
+from services.ods.docking_engine import DockingPort, DockPair, dock_pairs
 from services.ods.engine import SatelliteSpec
 
 T = TypeVar("T")
@@ -123,6 +130,8 @@ class SatellitePlan:
     robot_backend: str = ""
     #: that robot's workspace box in its base frame (min, max) [m]: a TCP outside it gives no initial pose
     workspace_m: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
+    #: `[satellite.docking]`: its docking port and capture envelope (None: no port)
+    docking: DockingPort | None = None
 
     @property
     def id(self) -> str:
@@ -152,6 +161,15 @@ class OdsPlan:
     lockstep_contact: bool
     #: a recorded run: start/resume need a live recorder, losing it pauses (`Overrides.require_recorder`)
     require_recorder: bool
+    #: `[ods] time_scale`: scenario seconds per bus second (≠ 1 only without forces: `compile_plan` checks)
+    time_scale: float = 1.0
+    #: the satellite pairs whose docking ports can capture (empty: the free-body engine)
+    dock_pairs: tuple[DockPair, ...] = ()
+
+    @property
+    def engine(self) -> Literal["free", "docking"]:
+        """Which engine the ODS integrates with (`services.ods.docking_engine.make_engine`)."""
+        return "docking" if self.dock_pairs else "free"
 
     @property
     def specs(self) -> list[SatelliteSpec]:
@@ -510,11 +528,39 @@ def _satellite_plans(scenario: Scenario, ov: Overrides) -> tuple[SatellitePlan, 
         if s.robot:
             ctl = _control_params(scenario, s.robot)
             box = (ctl.workspace_min_m, ctl.workspace_max_m)
+        port = None
+        if s.docking is not None:
+            d = s.docking
+            port = DockingPort(Port(np.asarray(d.port_position_m, float), np.asarray(d.port_axis, float)),
+                               Envelope(d.capture_distance_m, d.max_relative_speed_mps, d.max_lateral_m,
+                                        d.max_angle_rad), d.latch)
         out.append(SatellitePlan(spec, _v3(s.size_m), s.robot, s.sensor, tuple(s.push), applier,
                                  initial_pose=s.initial_pose,
                                  robot_backend=_robot_backend(scenario, s.robot, ov) if s.robot else "",
-                                 workspace_m=box))
+                                 workspace_m=box, docking=port))
     return tuple(out)
+
+
+def _time_scale(scenario: Scenario, file: str) -> float:
+    """`[ods] time_scale`, if the scenario has no forces: a measured force cannot be time-scaled honestly (a
+    mockup's contact lasts its real milliseconds, the robots cannot move k times faster into it). ConfigError
+    naming `ods.time_scale` and what has forces, else."""
+    k = float(scenario.ods.time_scale)
+    if k == 1.0:
+        return k
+    sats = scenario.satellite
+    why = [f"satellite[{i}].sensor = {s.sensor!r} (contact and pushes are measured forces)"
+           for i, s in enumerate(sats) if s.sensor]
+    why += [f"satellite[{i}].push (scripted pushes are forces)" for i, s in enumerate(sats) if s.push]
+    why += [f"satellite[{i}].docking (a docking port makes contact)" for i, s in enumerate(sats)
+            if s.docking is not None]
+    if scenario.sensor and not why:
+        why.append(f"sensor[0] = {scenario.sensor[0].id!r} (an F/T sensor measures forces)")
+    if why:
+        raise ConfigError(file, "ods.time_scale",
+                          f"{k:g} is only for contact-free scenarios (no sensors, contact or pushes); this one has "
+                          f"{'; '.join(why)}. Remove them or set ods.time_scale = 1")
+    return k
 
 
 def compile_plan(scenario: Scenario, lab: Lab, overrides: Overrides | None = None, name: str = "",
@@ -527,6 +573,7 @@ def compile_plan(scenario: Scenario, lab: Lab, overrides: Overrides | None = Non
     version = scenario_version(scenario, name)
     ods = scenario.ods
     sats = _satellite_plans(scenario, ov)
+    time_scale = _time_scale(scenario, str(scenario_path or name or scenario.scenario.name))
     ods_plan = OdsPlan(
         scenario=version, satellites=sats, omega_radps=mean_motion(scenario.orbit.altitude_m), step_s=ods.step_s,
         loop_hz=ods.loop_hz, publish_hz=ods.publish_hz, force_scale=ods.force_scale, torque_scale=ods.torque_scale,
@@ -535,6 +582,7 @@ def compile_plan(scenario: Scenario, lab: Lab, overrides: Overrides | None = Non
                                                                           if s.sensor]),
         lockstep_contact=scenario.contact.pose_source == "ods" and sum(1 for s in sats if s.sensor) > 1,
         require_recorder=ov.require_recorder,
+        time_scale=time_scale, dock_pairs=dock_pairs([s.docking for s in sats]),
     )
     contact = _contact_params(scenario)
     gravity = (0.0, 0.0, -lab.lab.gravity_mps2)

@@ -6,6 +6,7 @@ Naming: `a_T_b` is the pose of frame b in frame a (maps b coordinates to a coord
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import pinocchio as pin
@@ -101,8 +102,8 @@ def mat_t(a: Mat3) -> Mat3:
     return (a[0], a[3], a[6], a[1], a[4], a[7], a[2], a[5], a[8])
 
 
-def cross3(a: Vec3, b: Vec3) -> Vec3:
-    """a × b (the same arithmetic as np.cross)."""
+def cross3(a: Sequence[float], b: Sequence[float]) -> Vec3:
+    """a × b (the same arithmetic as np.cross) of two 3-sequences (tuples or plain lists)."""
     return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
 
 

@@ -10,14 +10,17 @@ A source adds its wrench averaged over one step [t0, t0 + step) into the (N, 3) 
 * `ScriptedPushes`: the scenario's pushes that no sensor feels (`services.core.push.PushSchedule`).
 
 `ExternalForces` routes each received `ContactWrench` to the held wrench or to the packets and sums the sources
-in a fixed order. `OdsNode` and `replay --resimulate` both build it with `external_forces(plan)`, so a new source
+in a fixed order. After a docking capture (`DockingEngine`) the contact between the two members is internal to
+the stack: the engine sums the members' wrenches at the stack COM, where that pair cancels, and
+`ExternalForces.awaited_packets` no longer holds the integration for their contact packets (`docked_with`).
+`OdsNode` and `replay --resimulate` both build it with `external_forces(plan)`, so a new source
 (thrusters, a docking latch) is one class added here and in that list.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
@@ -129,6 +132,16 @@ class ExternalForces:
     def __init__(self, sources: Sequence[ForceSource], held: HeldContactWrench, packets: ContactPacketSource) -> None:
         self.sources = list(sources)
         self.held, self.packets = held, packets
+        #: satellite index -> the id it is latched to in a docked stack ("" while free): set by the ODS from its
+        #: engine (`DockingEngine.partner_of`)
+        self.docked_with: Callable[[int], str] = _free
+
+    def awaited_packets(self, in_contact: Sequence[bool]) -> list[int]:
+        """Satellites in an emulated contact whose next packet has not arrived yet (the ODS holds the step for
+        them). A docked member is not waited for: its contact with its partner is internal to the stack (equal
+        and opposite at the stack's COM, so it cannot change the motion)."""
+        return [i for i, c in enumerate(in_contact)
+                if c and not self.packets.packets.queued(i) and not self.docked_with(i)]
 
     def route(self, index: int, recv_s: float, force: np.ndarray, torque: np.ndarray, faulty: bool,
               apply_from_s: float | None, apply_for_s: float) -> Routed:
@@ -163,6 +176,11 @@ class ExternalForces:
         """Scenario reset: every source forgets its state."""
         for s in self.sources:
             s.reset()
+
+
+def _free(index: int) -> str:
+    """No satellite is docked (the free-body engine)."""
+    return ""
 
 
 def external_forces(plan: OdsPlan) -> ExternalForces:

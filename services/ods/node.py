@@ -41,6 +41,7 @@ from services.interfaces.messages import (
     Vector3,
     Wrench,
 )
+from services.ods.docking_engine import DockingEngine, make_engine
 from services.ods.engine import OdsEngine
 from services.ods.forces import external_forces
 from services.ods.initial_pose import take_initial_poses, tcp_pose_R
@@ -128,9 +129,13 @@ class OdsNode(Node):
         self.step_ns = round(plan.step_s * 1e9)
         self.steps_per_tick = max(1, round(1.0 / (plan.loop_hz * plan.step_s)))
         self.omega = plan.omega_radps
-        self.engine = OdsEngine(plan.specs, self.omega, plan.step_s)
+        self.time_scale = plan.time_scale  # scenario seconds per bus second (contact-free scenarios only)
+        # docking ports: the docking engine (a capture merges two satellites into one stack)
+        self.engine: OdsEngine | DockingEngine = make_engine(plan.specs, self.omega, plan.step_s, plan.dock_pairs)
         n = len(plan.satellites)
         self.forces = external_forces(plan)
+        if isinstance(self.engine, DockingEngine):  # docked members: their mutual contact is internal
+            self.forces.docked_with = self.engine.partner_of
         self.wrenches = self.forces.held.input
         self.packets = self.forces.packets.packets
         self.peers = [Peer(service, ident) for service, ident in plan.peers]
@@ -300,7 +305,7 @@ class OdsNode(Node):
             if self.run_state == "running" and es is not None and self._origin_ns is not None:
                 # scenario time integrated after the e-stop reached this process (≤ one tick: it pauses before
                 # integrating the tick that takes it; negative if the clock was behind)
-                self.estop_freeze_lag_s = self.engine.time_s - (es.recv_ns - self._origin_ns) * 1e-9
+                self.estop_freeze_lag_s = self.engine.time_s - self._scenario_ns(es.recv_ns - self._origin_ns) * 1e-9
             self._pause("e-stop")
 
     def last_estop(self) -> EStop | None:
@@ -377,7 +382,7 @@ class OdsNode(Node):
     def _run_from(self, now_ns: int, verb: str) -> None:
         """Run the scenario clock from the step reached: origin so that origin + steps·step = now. Measured wrenches
         held from the standstill are dropped (sensed while nothing moved: never integrated)."""
-        self._origin_ns = now_ns - self._steps_done * self.step_ns
+        self._origin_ns = now_ns - self._bus_ns(self._steps_done * self.step_ns)
         self.run_state, self.pause_reason = "running", ""
         self._wait_since_ns = None
         self.wrenches.clear()
@@ -448,12 +453,12 @@ class OdsNode(Node):
         if self.forces.held.active():
             self._last_active_ns = now_ns
         if self.run_state == "running" and self._origin_ns is not None:
-            target = (now_ns - self._origin_ns) // self.step_ns
+            target = self._scenario_ns(now_ns - self._origin_ns) // self.step_ns
             todo = int(target - self._steps_done)
             max_catchup = self._max_catchup_steps()
             if todo > max_catchup:
                 self.slipped_steps += todo - max_catchup
-                self._origin_ns += (todo - max_catchup) * self.step_ns
+                self._origin_ns += self._bus_ns((todo - max_catchup) * self.step_ns)
                 todo = max_catchup
             step_s = self.plan.step_s
             if any(self._in_contact):  # emulated contact: one tick at a time (regular 2 ms contact packets);
@@ -473,6 +478,14 @@ class OdsNode(Node):
             period = round(1e9 / self.plan.publish_hz)
             self._next_pub_ns = (now_ns // period + 1) * period
 
+    def _scenario_ns(self, bus_ns: int) -> int:
+        """Scenario time elapsed in `bus_ns` of bus time (`[ods] time_scale` k: k times as much)."""
+        return bus_ns if self.time_scale == 1.0 else round(bus_ns * self.time_scale)
+
+    def _bus_ns(self, scenario_ns: int) -> int:
+        """Bus time in which `scenario_ns` of scenario time elapse (the inverse of `_scenario_ns`)."""
+        return scenario_ns if self.time_scale == 1.0 else round(scenario_ns / self.time_scale)
+
     def _must_wait_for_packet(self, t0: float, now_ns: int) -> bool:
         """During an emulated contact, hold the integration at t0 until the next packet arrived (bounded).
 
@@ -481,7 +494,7 @@ class OdsNode(Node):
         scenario clock stands still (its origin is re-based on every waiting tick), so a late packet never leads to
         a catch-up jump of the satellites; past `PACKET_WAIT_S` the scenario pauses.
         """
-        waiting = [i for i, c in enumerate(self._in_contact) if c and not self.packets.queued(i)]
+        waiting = self.forces.awaited_packets(self._in_contact)  # a docked stack's internal contact is not awaited
         if not waiting:
             if self._wait_since_ns is not None:  # the packet came
                 self.contact_wait_s += (now_ns - self._wait_since_ns) * 1e-9
@@ -491,7 +504,7 @@ class OdsNode(Node):
             self._wait_since_ns = now_ns
         if now_ns - self._wait_since_ns <= PACKET_WAIT_S * 1e9:
             # the scenario clock stands still: scenario time "now" stays the step reached (no catch-up later)
-            self._origin_ns = now_ns - self._steps_done * self.step_ns
+            self._origin_ns = now_ns - self._bus_ns(self._steps_done * self.step_ns)
             return True
         self.packet_timeouts += 1
         late = [self.engine.ids[i] for i in waiting]
@@ -506,9 +519,13 @@ class OdsNode(Node):
         rows = self.engine.rows()
         lin_acc, ang_acc = self._accelerations(time_s, rows)
         mirrored = self._mirrored_poses(now_ns) if self._tcp_sats and self.run_state == "loaded" else {}
+        k = self.time_scale
+        partner = self.forces.docked_with  # docking: the satellite each one is latched to ("" while free)
         for i, (sat_id, (p, v, q, w)) in enumerate(zip(self.engine.ids, rows, strict=True)):
             if sat_id in mirrored:
                 p, q = mirrored[sat_id]
+            if k != 1.0:  # a time-scaled run: the rates the mockups move at in the lab (per wall second)
+                v, w = [x * k for x in v], [x * k for x in w]
             msg = SatelliteState(
                 timestamp=stamp,
                 sat_id=sat_id,
@@ -521,6 +538,8 @@ class OdsNode(Node):
                 wrench_stamp=self._wrench_stamp[i],
                 linear_acceleration=Vector3(*lin_acc[i]),
                 angular_acceleration=Vector3(*ang_acc[i]),
+                time_scale=k,
+                docked_with=partner(i),
             )
             self._pubs[sat_id].put(msg)
 
@@ -599,6 +618,8 @@ class OdsNode(Node):
             "slipped_steps": self.slipped_steps,
             "pause_reason": self.pause_reason,
         }
+        if self.time_scale != 1.0:
+            details["time_scale"] = self.time_scale
         details.update({f"wrench_rejected_{k}": v for k, v in self.wrenches.rejected.items() if v})
         details["wrench_accepted"] = self.wrenches.accepted
         details["contact_packets"] = self.packets.applied
