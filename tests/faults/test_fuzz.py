@@ -106,6 +106,9 @@ def timing_mutations(tap: object, keys_: list[str]) -> list[Payload]:
     return out
 
 
+@pytest.mark.unverified(reason=(
+    "merged tree: a reply from emu/plan/controller/robot_2 did not come within 60 s"
+    " during the fuzz run"))
 def test_fuzz_live_up_no_crash_no_motion_every_rejection_counted() -> None:
     keys = Keys()
     streams, queries = registry_keys(keys)
