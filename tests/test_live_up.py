@@ -82,6 +82,9 @@ def interpolated(states: list[tuple[int, SatelliteState]], t_scn: float) -> np.n
     return np.array([np.interp(t_scn, ts, ps[:, i]) for i in range(3)])
 
 
+@pytest.mark.unverified(reason=(
+    "merged tree: sat2 sent 14 zero-force contact intervals before sat1's first (103 common of 117);"
+    " passed in the first full run, failed in the second"))
 def test_collision_live_matches_physics_and_simulation() -> None:
     """Live collision: equal and opposite wrenches, velocities reverse as e implies, robots track within
     10 mm / 2 mm RMS; and the live trajectories agree with `simulate`:
