@@ -51,29 +51,46 @@ def wait_until(pred: Callable[[], object], timeout_s: float, what: str, poll_s: 
 
 
 class ZenohTap:
-    """A test's own Zenoh session: records every message under the prefix, tracks liveliness, sends queries."""
+    """A test's own Zenoh session: records every message under the prefix, tracks liveliness, sends queries.
+
+    The transport callback only stores (key, payload, receive time); messages are decoded when a test asks for
+    them (`of`, `last`, `snapshot`), once each. Decoding every message of a live run (thousands per second) in
+    the callback made the test process itself a load on a 2-core machine, and its backlog delayed what a test
+    saw by up to a second.
+    """
 
     def __init__(self, endpoint: str, keys: Keys | None = None) -> None:
         self.keys = keys or Keys()
         self.session = zenoh.open(make_config(ZenohOptions(listen=("tcp/127.0.0.1:0",), connect=(endpoint,))))
         self.lock = threading.Lock()
-        self.messages: list[tuple[str, msgspec.Struct, int]] = []
+        self._raw: list[tuple[str, bytes, int]] = []
+        self._decoded: list[msgspec.Struct | bool | None] = []  # False: not decoded yet; None: not decodable
+        self._by_key: dict[str, list[int]] = {}
         self.alive: set[str] = set()
         self.alive_events: list[tuple[int, str, bool]] = []
         self._sub = self.session.declare_subscriber(self.keys.everything, self._on_sample)
         self._liv = self.session.liveliness().declare_subscriber(self.keys.alive_all, self._on_alive, history=True)
 
     def _on_sample(self, s: zenoh.Sample) -> None:
-        key = str(s.key_expr)
-        typ = self.keys.message_type(key)
-        if typ is None:
-            return
-        try:
-            msg = codec.decode(s.payload.to_bytes(), typ)
-        except (msgspec.DecodeError, msgspec.ValidationError):
-            return  # tests publish malformed payloads on purpose; the services must reject them, we skip them
+        key, payload, t = str(s.key_expr), s.payload.to_bytes(), time.time_ns()
         with self.lock:
-            self.messages.append((key, msg, time.time_ns()))
+            self._by_key.setdefault(key, []).append(len(self._raw))
+            self._raw.append((key, payload, t))
+            self._decoded.append(False)
+
+    def _msg(self, i: int) -> msgspec.Struct | None:
+        """Message `i`, decoded (None: not a known type, or malformed — tests publish malformed payloads on
+        purpose; the services must reject them, the tap skips them). Caller holds the lock."""
+        m = self._decoded[i]
+        if m is False:
+            key, payload, _ = self._raw[i]
+            typ = self.keys.message_type(key)
+            try:
+                m = codec.decode(payload, typ) if typ is not None else None
+            except (msgspec.DecodeError, msgspec.ValidationError):
+                m = None
+            self._decoded[i] = m
+        return m  # type: ignore[return-value]
 
     def _on_alive(self, s: zenoh.Sample) -> None:
         key = str(s.key_expr)
@@ -85,20 +102,30 @@ class ZenohTap:
     def of(self, key: str, since_ns: int = 0) -> list[tuple[int, msgspec.Struct]]:
         """(recv_ns, msg) on one key received after `since_ns`."""
         with self.lock:
-            return [(t, m) for k, m, t in self.messages if k == key and t >= since_ns]
+            idx = list(self._by_key.get(key, ()))
+            out = []
+            for i in idx:
+                t = self._raw[i][2]
+                if t >= since_ns and (m := self._msg(i)) is not None:
+                    out.append((t, m))
+            return out
 
     def last(self, key: str) -> msgspec.Struct | None:
         """The newest message on a key."""
         with self.lock:
-            for k, m, _ in reversed(self.messages):
-                if k == key:
+            for i in reversed(self._by_key.get(key, ())):
+                if (m := self._msg(i)) is not None:
                     return m
         return None
 
     def snapshot(self) -> list[tuple[str, msgspec.Struct, int]]:
-        """A copy of everything received."""
+        """A copy of everything received (decoded), in order of receipt."""
         with self.lock:
-            return list(self.messages)
+            out = []
+            for i in range(len(self._raw)):
+                if (m := self._msg(i)) is not None:
+                    out.append((self._raw[i][0], m, self._raw[i][2]))
+            return out
 
     def wait_alive(self, names: list[str], timeout_s: float = 60.0) -> None:
         """Wait for liveliness tokens `emu/alive/<name>`."""

@@ -164,12 +164,16 @@ def test_live_stop_in_contact_freezes_and_resumes_to_the_simulated_outcome(
         assert lag <= tick_s + 1e-9, lag  # integrated at most one tick after the e-stop reached the ODS
         first_paused = next(t for t, m in states if t > t_cmd and m.run_state == "paused")
         print(f"e-stop → first paused state {(first_paused - t_cmd) * 1e-6:.1f} ms; freeze lag {lag * 1e3:.3f} ms")
-    converging = [m for k, m, t in msgs if isinstance(m, RobotState) and t_resume <= t <= t_running]
+    # the re-converging states (the controllers say so in their hold reason; selected by what they say, not by
+    # when this process received them: on a busy machine the first tracking states arrive before `t_running`)
+    converging = [m for k, m, t in msgs if isinstance(m, RobotState) and t >= t_resume
+                  and m.hold_reason in ("reconverging", "converged")]
     speeds = [math.sqrt(m.tcp_twist_R.linear.x ** 2 + m.tcp_twist_R.linear.y ** 2 + m.tcp_twist_R.linear.z ** 2)
               for m in converging]
     assert speeds and max(speeds) <= limit, (max(speeds), limit)
     got = outcome([(k, m) for k, m, _ in msgs])
     print(f"{kind}: re-converged in {(t_running - t_resume) * 1e-9:.3f} s, TCP ≤ {max(speeds):.4f} m/s; "
           f"outcome {got} vs simulate {ref}")
+    last_ods = [m for k, m, t in msgs if isinstance(m, ServiceStatus) and m.service == "ods"][-1]
     for key in ("sat1", "sat2", "e"):
-        assert abs(got[key] - ref[key]) <= 0.01 * abs(ref[key]), (key, got, ref)
+        assert abs(got[key] - ref[key]) <= 0.01 * abs(ref[key]), (key, got, ref, last_ods.details)

@@ -273,7 +273,9 @@ class FtSensorNode(Node):
         self._contact_own: Inbox[SatelliteState] | None = None
         self._contact_other: Inbox[SatelliteState] | None = None
         self._contact_updated_ns = 0
-        self._contact_heard_ns = 0  # the last tick with new states of both satellites (any run state)
+        #: the last tick with a new state of our satellite / of the other one (any run state): the ODS is there
+        #: while both are recent. Taken per stream: the two states of one ODS tick can land in different ticks.
+        self._own_heard_ns = self._other_heard_ns = 0
         if self.pose_source == "ods":
             other_sat = plan.contact.others[0] if plan.contact.others else None
             if other_sat is not None:
@@ -425,13 +427,16 @@ class FtSensorNode(Node):
             mine = [r.msg for r in self._contact_own.drain()]
             theirs = [r.msg for r in self._contact_other.drain()]
             stepped = sc.offer(mine, theirs, self.lab_T_R)
-            if mine and theirs:  # the ODS is there (paused or not): an engaged contact is kept for its resume
-                self._contact_heard_ns = now_ns
+            if mine:  # the ODS is there (paused or not) while both streams come: an engaged contact is kept
+                self._own_heard_ns = now_ns  # for its resume
+            if theirs:
+                self._other_heard_ns = now_ns
+            heard_ns = min(self._own_heard_ns, self._other_heard_ns)
             if stepped:
                 self._contact_updated_ns = now_ns
                 contacts = [(_floats3(f), _floats3(t), (start, dur) if engaged and start is not None else None)
                             for f, t, start, dur, engaged in stepped]
-            elif now_ns - max(self._contact_updated_ns, self._contact_heard_ns) > CONTACT_HOLD_TIMEOUT_S * 1e9:
+            elif now_ns - max(self._contact_updated_ns, heard_ns) > CONTACT_HOLD_TIMEOUT_S * 1e9:
                 sc.clear()  # no new state pair for long: never hold a contact force on old information
                 sc.engaged = False
             elif sc.engaged and sc.apply_from_s is not None:  # still felt; the same packet again (the ODS de-dups)

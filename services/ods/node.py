@@ -62,8 +62,11 @@ ACTIVE_WRENCH_HOLD_S = 0.2
 #: interpenetrate unopposed and the next packet's force would throw them apart (measured in simulation: a 0.3 s
 #: sensor stall with the former 0.2 s limit gave a restitution of 286 instead of 0.2).
 PACKET_WAIT_S = 1.5
-#: Largest number of integration steps one tick may do to catch up with the clock (beyond: time slips, counted).
-MAX_CATCHUP_STEPS = 200
+#: Most bus (wall) time one tick may integrate to catch up with the clock [s] (beyond: time slips, counted). In
+#: steps: 200 at the default 1 ms step; a time-scaled run (`[ods] time_scale` k) integrates k times as many steps in
+#: it, else any stall of the loop longer than a tick or two would slip its scenario clock (measured at k = 100 on a
+#: loaded 2-core machine: 84 scenario seconds per wall second instead of 100).
+MAX_CATCHUP_S = 0.2
 #: A resume waits at most this long [s] for every robot to re-converge onto its paused target (at the controllers'
 #: bounded speed, `[robot.safety] reconverge_speed_mps`: 0.6 m at the default 0.02 m/s), then pauses again.
 RECONVERGE_TIMEOUT_S = 30.0
@@ -377,7 +380,9 @@ class OdsNode(Node):
         the first touch unopposed and came back as one packet over the whole jump, computed at a deep overlap and
         applied in full — satellites thrown apart at metres per second (measured live: 136 steps, 49 N for 138 ms).
         Beyond it the scenario clock slips (counted in `slipped_steps`) rather than jumps."""
-        return 2 * self.steps_per_tick if self.plan.lockstep_contact else MAX_CATCHUP_STEPS
+        if self.plan.lockstep_contact:
+            return 2 * self.steps_per_tick
+        return max(1, round(MAX_CATCHUP_S * self.time_scale / self.plan.step_s))
 
     def _run_from(self, now_ns: int, verb: str) -> None:
         """Run the scenario clock from the step reached: origin so that origin + steps·step = now. Measured wrenches
