@@ -14,6 +14,9 @@ controller, each sensor, the recorder, the dashboard — built from the cores' o
   actual TCP poses);
 * `[ods] time_scale`: only for a scenario without forces (no sensor, push or docking port: a measured force
   cannot be time-scaled honestly), refused here naming `ods.time_scale`;
+* a chaser's thrusters and guidance (`[satellite.thrusters]`, `[satellite.guidance]`): the thruster model and the
+  guidance parameters on its `SatellitePlan`, the guidance period on the ODS step grid, Ω from `[orbit]`
+  (`mean_motion_radps` for a compressed orbit); the ODS flies it (`services.ods.forces.ThrusterSource`);
 * the ODS's engine: with two or more docking ports the docking engine (capture into a rigid stack), else the
   free bodies;
 * the loop phases of the node families on the shared time grid, and every default (the scenario struct
@@ -42,8 +45,9 @@ from services.core.docking import Envelope, Port
 from services.core.feedforward import ServoModel
 from services.core.ik import IKGains
 from services.core.ik_baselines import BaselineParams
-from services.core.orbit import mean_motion
 from services.core.push import Push
+from services.core.rendezvous import GuidanceParams
+from services.core.thrusters import ThrusterModel
 from services.core.vfdm import VfdmParams, VirtualModelParams
 from services.core.wrench import ProcessorConfig
 from services.ftsensor.sim_backend import SimSensorParams
@@ -132,6 +136,11 @@ class SatellitePlan:
     workspace_m: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
     #: `[satellite.docking]`: its docking port and capture envelope (None: no port)
     docking: DockingPort | None = None
+    #: `[satellite.thrusters]` and `[satellite.guidance]`: a chaser's thrusters, its guidance and its passive
+    #: target's id (None / "": a passive satellite)
+    thrusters: ThrusterModel | None = None
+    guidance: GuidanceParams | None = None
+    guidance_target: str = ""
 
     @property
     def id(self) -> str:
@@ -180,6 +189,12 @@ class OdsPlan:
     def direct_pushes(self) -> list[list[Push]]:
         """Per satellite, the pushes the ODS applies itself (those no sensor feels)."""
         return [list(s.pushes) if s.push_applier == "ods" else [] for s in self.satellites]
+
+    @property
+    def chasers(self) -> list[tuple[int, int]]:
+        """(chaser index, target index) of every satellite flown by its guidance (`ThrusterSource`)."""
+        index = {s.id: i for i, s in enumerate(self.satellites)}
+        return [(i, index[s.guidance_target]) for i, s in enumerate(self.satellites) if s.guidance is not None]
 
     @property
     def robot_tcp_satellites(self) -> list[tuple[str, str]]:
@@ -322,6 +337,8 @@ class DashboardPlan:
     satellites: tuple[DashboardSatellite, ...]
     robots: tuple[DashboardRobot, ...]
     sensors: tuple[str, ...]
+    #: the chasers whose thrust is shown (`emu/sat/{sat}/thrust`)
+    thrusters: tuple[str, ...] = ()
 
     def expected_services(self, with_recorder: bool = True) -> list[tuple[str, str]]:
         """The (service, id) pairs this scenario runs (liveliness names of `orbitemu up`), dashboard included."""
@@ -511,6 +528,7 @@ def _control_params(scenario: Scenario, robot_id: str, servo: ServoModel | None 
 
 def _satellite_plans(scenario: Scenario, ov: Overrides) -> tuple[SatellitePlan, ...]:
     out = []
+    omega = scenario.orbit_rate()
     for s in scenario.satellite:
         inertia = (np.asarray(s.inertia_kgm2, float) if s.inertia_kgm2
                    else box_inertia(s.mass_kg, np.asarray(s.size_m, float)))
@@ -534,10 +552,20 @@ def _satellite_plans(scenario: Scenario, ov: Overrides) -> tuple[SatellitePlan, 
             port = DockingPort(Port(np.asarray(d.port_position_m, float), np.asarray(d.port_axis, float)),
                                Envelope(d.capture_distance_m, d.max_relative_speed_mps, d.max_lateral_m,
                                         d.max_angle_rad), d.latch)
+        thrusters = guidance = None
+        if s.thrusters is not None and s.guidance is not None:  # the scenario checked them (`_check_guidance`)
+            th, g = s.thrusters, s.guidance
+            thrusters = ThrusterModel(_v3(th.max_force_n), th.min_impulse_ns, th.deadband_mps)
+            guidance = GuidanceParams(
+                omega_radps=omega, period_s=round(1.0 / (g.rate_hz * scenario.ods.step_s)) * scenario.ods.step_s,
+                hold_point_m=_v3(g.hold_point_m), transfer_time_s=g.transfer_time_s, hold_s=g.hold_s,
+                axis=g.approach, standoff_m=g.standoff_m, approach_speed_mps=g.approach_speed_mps,
+                braking_mps2=g.braking_mps2, time_constant_s=g.time_constant_s, tolerance_m=g.tolerance_m)
         out.append(SatellitePlan(spec, _v3(s.size_m), s.robot, s.sensor, tuple(s.push), applier,
                                  initial_pose=s.initial_pose,
                                  robot_backend=_robot_backend(scenario, s.robot, ov) if s.robot else "",
-                                 workspace_m=box, docking=port))
+                                 workspace_m=box, docking=port, thrusters=thrusters, guidance=guidance,
+                                 guidance_target=s.guidance.target if s.guidance is not None else ""))
     return tuple(out)
 
 
@@ -554,6 +582,8 @@ def _time_scale(scenario: Scenario, file: str) -> float:
     why += [f"satellite[{i}].push (scripted pushes are forces)" for i, s in enumerate(sats) if s.push]
     why += [f"satellite[{i}].docking (a docking port makes contact)" for i, s in enumerate(sats)
             if s.docking is not None]
+    why += [f"satellite[{i}].thrusters (thrust is a force; the guidance runs in scenario time)"
+            for i, s in enumerate(sats) if s.thrusters is not None]
     if scenario.sensor and not why:
         why.append(f"sensor[0] = {scenario.sensor[0].id!r} (an F/T sensor measures forces)")
     if why:
@@ -575,7 +605,7 @@ def compile_plan(scenario: Scenario, lab: Lab, overrides: Overrides | None = Non
     sats = _satellite_plans(scenario, ov)
     time_scale = _time_scale(scenario, str(scenario_path or name or scenario.scenario.name))
     ods_plan = OdsPlan(
-        scenario=version, satellites=sats, omega_radps=mean_motion(scenario.orbit.altitude_m), step_s=ods.step_s,
+        scenario=version, satellites=sats, omega_radps=scenario.orbit_rate(), step_s=ods.step_s,
         loop_hz=ods.loop_hz, publish_hz=ods.publish_hz, force_scale=ods.force_scale, torque_scale=ods.torque_scale,
         wrench_timeout_s=ods.wrench_timeout_s, pause_on_peer_loss=ods.pause_on_peer_loss, phase_s=PHASE_ODS_S,
         peers=tuple([("controller", s.robot) for s in sats if s.robot] + [("ftsensor", s.sensor) for s in sats
@@ -667,6 +697,7 @@ def compile_plan(scenario: Scenario, lab: Lab, overrides: Overrides | None = Non
                                     _robot_backend(scenario, r.id, ov), r.approach_speed_fraction)
                      for r in scenario.robot if r.id in {x.id for x in lab.robot}),
         sensors=tuple(x.id for x in scenario.sensor),
+        thrusters=tuple(s.id for s in scenario.satellite if s.thrusters is not None),
     )
     restitution = contact.restitution if len(scenario.satellite) > 1 else None
     return RunPlan(

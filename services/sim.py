@@ -229,6 +229,11 @@ def simulate(
 
         captures = CaptureLog()  # docking: the pairs latched into a stack (the sweep's `captured`)
         sim.bus.taps.append(captures.add)
+        from services.recorder.thrust_metrics import ThrustLog
+        from services.recorder.thrust_metrics import flat as thrust_flat
+
+        thrust = ThrustLog()  # rendezvous: each chaser's thrust, Δv used, hold-point error
+        sim.bus.taps.append(thrust.add)
         if writer is not None:
             sim.bus.taps.append(writer.write_msg)
         t0 = time.perf_counter()
@@ -239,7 +244,8 @@ def simulate(
             sim.close()
         metrics = compute_metrics(collected.inputs(), expected_restitution=plan.expected_restitution)
         if writer is not None:
-            writer.add_metadata("orbitemu.simulate_metrics", {k: repr(v) for k, v in metrics.flat().items()})
+            writer.add_metadata("orbitemu.simulate_metrics",
+                                {k: repr(v) for k, v in {**metrics.flat(), **thrust_flat(thrust.metrics())}.items()})
             writer.close()
     except BaseException:
         if isinstance(writer, WriterProcess):  # a failed run keeps what reached the file, as a complete file
@@ -254,7 +260,8 @@ def simulate(
         "wall_s": round(wall, 3),
         "speed_x": round((duration + WARMUP_S) / wall, 2) if wall > 0 else float("inf"),
         "messages": collected.count,
-        "metrics": {**metrics.to_dict(), "captures": captures.captures()},
+        "metrics": {**metrics.to_dict(), "captures": captures.captures(),
+                    **({"thrust": thrust.metrics()} if thrust.series else {})},
     }
     return summary
 

@@ -37,6 +37,9 @@ def sample(typ: type[msgspec.Struct]) -> msgspec.Struct:
         m.SatelliteState: lambda: m.SatelliteState(timestamp=t, sat_id="sat1", scenario_time_s=1.5,
                                                    run_state="running", pose=pose, twist=tw, applied_wrench=w,
                                                    wrench_stale=True, wrench_stamp=t),
+        m.Thrust: lambda: m.Thrust(timestamp=t, sat_id="chaser", target_id="target", scenario_time_s=10.1,
+                                   period_s=0.1, phase="approach", force=v, force_body=v, commanded_impulse=v,
+                                   delta_v_used_mps=0.05, reference_error=v, arrival_error=v),
         m.ContactWrench: lambda: m.ContactWrench(timestamp=t, sat_id="s", sensor_id="f", wrench=w, faulty=True,
                                                  fault="x", source_stamp=t),
         m.RawWrench: lambda: m.RawWrench(timestamp=t, sensor_id="f", backend="can", wrench=w, status_word=3,
@@ -106,6 +109,7 @@ def test_key_registry() -> None:
     assert k.message_type("lab7/emu/sat/a/wrench") is m.ContactWrench
     assert k.message_type("lab7/emu/robot/a/target") is m.RobotTarget
     assert k.message_type("lab7/emu/ft/a/raw") is m.RawWrench
+    assert k.sat_thrust("c") == "lab7/emu/sat/c/thrust" and k.message_type(k.sat_thrust("c")) is m.Thrust
     assert k.message_type("lab7/emu/ods/control") is None and k.message_type("other/sat/a/state") is None
     assert k.parse_alive("lab7/emu/alive/controller/robot_1") == ("controller", "robot_1")
     assert k.parse_alive("lab7/emu/status/controller/robot_1") is None

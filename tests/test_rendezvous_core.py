@@ -1,4 +1,5 @@
-"""Rendezvous guidance core (issue 18, part 4 — the pure laws; not yet wired into the ODS or a scenario).
+"""Rendezvous guidance core: the pure laws (services.core.rendezvous) and the thruster model
+(services.core.thrusters). The guidance flown in the ODS and the scenario: tests/test_rendezvous.py.
 
 Truths: an independent numerical integration of eqs. (1)–(3) (scipy solve_ivp at rtol 1e-12) for the two-impulse
 transfer, the ODS engine itself for an ideal (one-step) thruster, and the thruster limits by construction.
@@ -11,7 +12,8 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from services.core.orbit import mean_motion
-from services.core.rendezvous import Thrusters, braking_speed, cw_acceleration, two_impulse_transfer
+from services.core.rendezvous import braking_speed, cw_acceleration, two_impulse_transfer
+from services.core.thrusters import ThrusterModel
 from services.ods.engine import OdsEngine, SatelliteSpec
 
 OMEGA = mean_motion(800e3)
@@ -51,19 +53,31 @@ def test_ideal_thruster_in_the_ods_engine_reaches_the_hold_point_within_1_mm() -
     assert np.linalg.norm(eng.rows()[0][1]) < 1e-6  # at rest at the hold point after the second burn
 
 
-def test_limited_thrusters_never_exceed_their_limits_and_respect_the_impulse_bit() -> None:
-    th = Thrusters(max_force_n=0.05, min_impulse_ns=0.002, deadband_mps=1e-4)
+def test_limited_thrusters_never_exceed_their_limits_and_deliver_whole_bits() -> None:
+    """Saturation per axis, the deadband, and the minimum impulse bit: whole bits, the nearest to the command
+    (below half a bit nothing, from half a bit one bit), never more than fits in the period."""
+    th = ThrusterModel((0.05, 0.08, 0.02), min_impulse_ns=0.002, deadband_mps=1e-4)
+    lim = np.array(th.max_force_n)
     rng = np.random.default_rng(4)
-    for _ in range(500):
-        dv = rng.normal(scale=0.02, size=3)
-        f = th.command(1.5, dv, 0.1)
-        assert np.all(np.abs(f) <= 0.05)
+    mass, period = 1.5, 0.1
+    for _ in range(2000):
+        j = rng.normal(scale=0.006, size=3)
+        f = th.force(j, mass, period)
+        assert np.all(np.abs(f) <= lim)
+        got = th.impulse(j, mass, period)
         for k in range(3):
-            if f[k] != 0.0:
-                assert abs(f[k]) * 0.1 >= 0.002 and abs(dv[k]) > 1e-4
-                assert np.sign(f[k]) == np.sign(dv[k])
-    assert np.all(th.command(1.0, np.array([5e-5, -5e-5, 0.0]), 0.1) == 0.0)  # inside the deadband
-    assert th.command(1.0, np.array([0.001, 0.0, 0.0]), 0.1)[0] == 0.0  # 0.001 N·s < the 0.002 N·s bit
+            bits = got[k] / 0.002
+            assert abs(bits - round(bits)) < 1e-9  # whole bits
+            if got[k] != 0.0:
+                assert np.sign(got[k]) == np.sign(j[k]) and abs(j[k]) / mass > 1e-4
+            if abs(j[k]) < lim[k] * period and abs(j[k]) / mass > 1e-4:
+                assert abs(got[k] - j[k]) <= 0.001 + 1e-12  # within half a bit of an unsaturated command
+    assert np.all(th.impulse(np.array([1e-4, -1e-4, 0.0]), 1.0, 0.1) == 0.0)  # deadband: 1e-4 m/s
+    assert th.impulse(np.array([0.00099, 0.0, 0.0]), 1.0, 0.1)[0] == 0.0  # below half a bit: nothing
+    assert th.impulse(np.array([0.0011, 0.0, 0.0]), 1.0, 0.1)[0] == 0.002  # from half a bit: one bit
+    assert th.impulse(np.array([0.0, 0.0, 1.0]), 1.0, 0.1)[2] == 0.002  # saturated: the one bit that fits
+    with pytest.raises(ValueError, match="min_impulse_ns"):
+        ThrusterModel((0.01, 0.1, 0.1), min_impulse_ns=0.002).check_period(0.1)
 
 
 def test_braking_profile() -> None:

@@ -43,6 +43,10 @@ class Keys:
         """Contact wrench at the satellite COM in R (ftsensor)."""
         return f"{self.prefix}/sat/{sat}/wrench"
 
+    def sat_thrust(self, sat: str) -> str:
+        """The thrust a chaser's guidance applies, one message per guidance period (ods)."""
+        return f"{self.prefix}/sat/{sat}/thrust"
+
     def robot_state(self, robot: str) -> str:
         """Measured robot state (controller)."""
         return f"{self.prefix}/robot/{robot}/state"
@@ -128,6 +132,7 @@ class Keys:
 _CHANNEL_PATTERNS: tuple[tuple[re.Pattern[str], type[msgspec.Struct]], ...] = (
     (re.compile(r"^sat/[^/]+/state$"), m.SatelliteState),
     (re.compile(r"^sat/[^/]+/wrench$"), m.ContactWrench),
+    (re.compile(r"^sat/[^/]+/thrust$"), m.Thrust),
     (re.compile(r"^robot/[^/]+/state$"), m.RobotState),
     (re.compile(r"^robot/[^/]+/target$"), m.RobotTarget),
     (re.compile(r"^ft/[^/]+/raw$"), m.RawWrench),

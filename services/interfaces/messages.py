@@ -174,6 +174,42 @@ class SatelliteState(msgspec.Struct, frozen=True, gc=False):
     docked_with: str = ""
 
 
+#: The rendezvous guidance's phases (services.core.rendezvous.PHASES), in the order it runs them.
+ThrustPhase = Literal["transfer", "coast", "hold", "approach", "standoff"]
+#: An id chunk as it appears in a key (services.interfaces.keys.ID_PATTERN: at most 64 characters).
+Ident = Annotated[str, msgspec.Meta(max_length=64)]
+NonNegative = Annotated[float, msgspec.Meta(ge=0.0, le=MAX_COMPONENT)]
+
+
+class Thrust(msgspec.Struct, frozen=True, gc=False):
+    """`emu/sat/{sat}/thrust`: the thrust a chaser's guidance applies over one guidance period, from the ODS
+    (docs/rendezvous.md). One message per period, published when the ODS has integrated into it.
+
+    `force` (R axes) is held constant over [scenario_time_s, scenario_time_s + period_s) and is part of the
+    satellite's `applied_wrench`; `force_body` is the same force in body axes, where the per-axis limits apply;
+    `commanded_impulse` is what the guidance asked of the thrusters (body axes, before deadband, saturation and
+    the minimum impulse bit). `delta_v_used_mps` is the running Σ|impulse|/m over axes and periods;
+    `reference_error` the chaser's position relative to its phase's reference (hold or stand-off point) at the
+    period's start; `arrival_error` its position relative to the hold point at the planned arrival (None before).
+    """
+
+    SCHEMA: ClassVar[str] = "orbitemu.Thrust"
+
+    timestamp: Time
+    sat_id: Ident
+    target_id: Ident
+    scenario_time_s: NonNegative
+    period_s: Annotated[float, msgspec.Meta(gt=0.0, le=MAX_PACKET_S)]
+    phase: ThrustPhase
+    force: Vector3
+    force_body: Vector3
+    commanded_impulse: Vector3
+    delta_v_used_mps: NonNegative
+    reference_error: Vector3
+    arrival_error: Vector3 | None = None
+    frame_id: Annotated[str, msgspec.Meta(max_length=8)] = "R"
+
+
 class ContactWrench(msgspec.Struct, frozen=True, gc=False):
     """`emu/sat/{sat}/wrench`: the external contact wrench on a satellite at its COM, in R axes (ftsensor).
 
@@ -478,6 +514,7 @@ class ApproachReply(msgspec.Struct, frozen=True, gc=False):
 #: Every published or exchanged message type, for schema export and tests that walk them all.
 ALL_MESSAGES: tuple[type[msgspec.Struct], ...] = (
     SatelliteState,
+    Thrust,
     ContactWrench,
     RawWrench,
     RobotState,

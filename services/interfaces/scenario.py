@@ -56,6 +56,10 @@ class Orbit(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """`[orbit]`: circular orbit of the virtual observer (paper §2)."""
 
     altitude_m: Annotated[float, msgspec.Meta(gt=0, le=1e9)] = 800e3
+    #: A compressed orbit: this mean motion Ω [rad/s] instead of √(μ/a³) at `altitude_m` (which it then replaces).
+    #: For scenarios whose orbital motion must show within seconds (rendezvous: the CW coupling of a 10 s
+    #: transfer); at most 0.2 rad/s (a 31 s orbit). docs/rendezvous.md.
+    mean_motion_radps: Annotated[float, msgspec.Meta(ge=0, le=0.2)] | None = None
 
 
 class Ods(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -108,6 +112,54 @@ class Docking(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
             raise ValueError(f"port_axis: must be a unit vector (norm is {n:.6g}, allowed 1 ± 1e-6)")
 
 
+class Thrusters(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """`[satellite.thrusters]`: a pair of opposed on-off thrusters per body axis (`services.core.thrusters`).
+
+    max_force_n: the force each axis can give [N]; min_impulse_ns: the minimum impulse bit [N·s] (0: continuous
+    throttling); deadband_mps: a commanded velocity change per axis at most this large fires nothing [m/s]."""
+
+    max_force_n: tuple[Annotated[float, msgspec.Meta(gt=0, le=100)], Annotated[float, msgspec.Meta(gt=0, le=100)],
+                       Annotated[float, msgspec.Meta(gt=0, le=100)]]
+    min_impulse_ns: Annotated[float, msgspec.Meta(ge=0, le=10)] = 0.0
+    deadband_mps: Annotated[float, msgspec.Meta(ge=0, le=1)] = 0.0
+
+    def __post_init__(self) -> None:
+        _finite("max_force_n", self.max_force_n)
+        _finite("min_impulse_ns", (self.min_impulse_ns,))
+        _finite("deadband_mps", (self.deadband_mps,))
+
+
+class Guidance(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """`[satellite.guidance]`: the chaser's rendezvous guidance, run by the ODS at `rate_hz` (services.core.rendezvous,
+    docs/rendezvous.md): a two-impulse CW transfer from scenario time 0 to `hold_point_m` (relative to the passive
+    `target`, R axes) in `transfer_time_s`, a hold of `hold_s`, then a straight-line `approach` along R-bar (±x) or
+    V-bar (±y) with a braking profile to `standoff_m` from the target, held there."""
+
+    target: str
+    hold_point_m: Vec3
+    transfer_time_s: Annotated[float, msgspec.Meta(gt=0, le=3600)]
+    approach: Literal["r_bar", "v_bar"]
+    standoff_m: Annotated[float, msgspec.Meta(gt=0, le=10)]
+    rate_hz: Annotated[float, msgspec.Meta(gt=0, le=100)] = 10.0
+    hold_s: Annotated[float, msgspec.Meta(ge=0, le=3600)] = 5.0
+    approach_speed_mps: Annotated[float, msgspec.Meta(gt=0, le=0.25)] = 0.01
+    braking_mps2: Annotated[float, msgspec.Meta(gt=0, le=1)] = 0.001
+    time_constant_s: Annotated[float, msgspec.Meta(gt=0, le=60)] = 2.0
+    tolerance_m: Annotated[float, msgspec.Meta(gt=0, le=0.05)] = 0.002
+
+    def __post_init__(self) -> None:
+        _finite("hold_point_m", self.hold_point_m)
+        x, y, z = self.hold_point_m
+        on_axis, off = (abs(x), (y, z)) if self.approach == "r_bar" else (abs(y), (x, z))
+        if on_axis == 0.0 or any(off):
+            line = "x (R-bar): [x, 0, 0]" if self.approach == "r_bar" else "y (V-bar): [0, y, 0]"
+            raise ValueError(f"hold_point_m: the {self.approach} approach starts from a hold point on the target's "
+                             f"{line} with x or y != 0; got {list(self.hold_point_m)}")
+        if not self.standoff_m < on_axis:
+            raise ValueError(f"standoff_m: {self.standoff_m:g} m must be closer to the target than the hold point "
+                             f"({on_axis:g} m): the approach goes towards the target")
+
+
 class Satellite(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """`[[satellite]]`: one satellite, its body, initial state in R, and the hardware that emulates it."""
 
@@ -127,8 +179,17 @@ class Satellite(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     #: actual TCP mapped through the lab calibration into R, taken by the ODS at start; velocities from the file).
     initial_pose: Literal["file", "robot_tcp"] = "file"
     docking: Docking | None = None
+    thrusters: Thrusters | None = None
+    guidance: Guidance | None = None
 
     def __post_init__(self) -> None:
+        if self.guidance is not None and self.thrusters is None:
+            raise ValueError("guidance: a guidance needs [satellite.thrusters] to fly with")
+        if self.thrusters is not None and self.guidance is None:
+            raise ValueError("thrusters: thrusters without a [satellite.guidance] would never fire (add one)")
+        if self.guidance is not None and self.docking is not None:
+            raise ValueError("guidance: a guided chaser with a docking port is not supported (approach to a "
+                             "stand-off; docking.toml shows the capture)")
         if self.initial_pose == "robot_tcp" and not self.robot:
             raise ValueError("initial_pose: \"robot_tcp\" needs the robot the satellite rides on (set `robot`)")
         try:
@@ -315,6 +376,56 @@ class Scenario(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
                 if sat.sensor in used_s:
                     raise ValueError(f"satellite: sensor {sat.sensor!r} is used by more than one satellite")
                 used_s.add(sat.sensor)
+        self._check_guidance()
+
+    def _check_guidance(self) -> None:
+        """A chaser's target is another, passive satellite; its guidance period is a whole number of ODS steps, its
+        transfer time a whole number of periods and not singular; its thrusters' bit fits into one period."""
+        from services.core.rendezvous import transfer_singular
+        from services.core.thrusters import ThrusterModel
+
+        ids = [s.id for s in self.satellite]
+        for i, sat in enumerate(self.satellite):
+            g, th = sat.guidance, sat.thrusters
+            if g is None or th is None:
+                continue
+            key = f"satellite[{i}].guidance"
+            if g.target == sat.id or g.target not in ids:
+                others = [x for x in ids if x != sat.id]
+                raise ValueError(f"{key}.target: {g.target!r} is not another [[satellite]] id (allowed: "
+                                 f"{', '.join(others) or 'none defined'})")
+            tgt = self.satellite[ids.index(g.target)]
+            if tgt.thrusters is not None:
+                raise ValueError(f"{key}.target: the target {g.target!r} must be passive (it has thrusters)")
+            steps = 1.0 / (g.rate_hz * self.ods.step_s)
+            if abs(steps - round(steps)) > 1e-6 or round(steps) < 1:
+                raise ValueError(f"{key}.rate_hz: 1/(rate_hz*ods.step_s) must be a whole number of ODS steps per "
+                                 f"guidance period (got {steps:.4g})")
+            period = round(steps) * self.ods.step_s
+            periods = g.transfer_time_s / period
+            if abs(periods - round(periods)) > 1e-6 or round(periods) < 3:
+                raise ValueError(f"{key}.transfer_time_s: must be a whole number (>= 3) of guidance periods of "
+                                 f"{period:g} s (got {periods:.4g})")
+            if transfer_singular(self.orbit_rate(), g.transfer_time_s):
+                raise ValueError(f"{key}.transfer_time_s: no two-impulse transfer in {g.transfer_time_s:g} s at this "
+                                 "orbit (a whole orbit in plane, or half an orbit out of plane): choose another")
+            try:
+                ThrusterModel(th.max_force_n, th.min_impulse_ns, th.deadband_mps).check_period(period)
+            except ValueError as e:
+                raise ValueError(f"satellite[{i}].thrusters.{e}") from None
+            chaser = _half_extent(sat, g.approach)
+            target = _half_extent(tgt, g.approach)
+            if not g.standoff_m > chaser + target:
+                raise ValueError(f"{key}.standoff_m: {g.standoff_m:g} m would make the mockups touch (their half "
+                                 f"extents along the approach axis add up to {chaser + target:.4g} m); a stand-off "
+                                 "must keep them apart")
+
+    def orbit_rate(self) -> float:
+        """The mean motion Ω [rad/s] the ODS integrates with: `[orbit] mean_motion_radps`, else √(μ/a³)."""
+        from services.core.orbit import mean_motion
+
+        o = self.orbit
+        return o.mean_motion_radps if o.mean_motion_radps is not None else mean_motion(o.altitude_m)
 
     # ---- lookups ------------------------------------------------------------------------------------------
     def satellite_of_robot(self, robot_id: str) -> Satellite:
@@ -344,6 +455,15 @@ class Scenario(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
             if s.id == sensor_id:
                 return s
         raise KeyError(f"unknown sensor {sensor_id!r} (allowed: {[s.id for s in self.sensor]})")
+
+
+def _half_extent(sat: Satellite, axis: str) -> float:
+    """Half the extent [m] of a satellite's box along R x (r_bar) or R y (v_bar), at its initial orientation."""
+    x, y, z, w = sat.orientation_xyzw
+    rows = ([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)])
+    row = rows[0] if axis == "r_bar" else rows[1]
+    return 0.5 * sum(abs(c) * d for c, d in zip(row, sat.size_m, strict=True))
 
 
 def resolve_scenario_path(name_or_path: str) -> Path:

@@ -7,7 +7,10 @@ A source adds its wrench averaged over one step [t0, t0 + step) into the (N, 3) 
   the timeout, scaled), sampled once per ODS tick;
 * `ContactPacketSource`: emulated contact impulses, each applied exactly once over the scenario-time interval it
   was computed for (`ContactPackets`);
-* `ScriptedPushes`: the scenario's pushes that no sensor feels (`services.core.push.PushSchedule`).
+* `ScriptedPushes`: the scenario's pushes that no sensor feels (`services.core.push.PushSchedule`);
+* `ThrusterSource`: the thrust of each guided chaser (`services.core.rendezvous.RendezvousGuidance` through its
+  `services.core.thrusters.ThrusterModel`), decided once per guidance period from the engine's state at the
+  period's start and held constant over its steps.
 
 `ExternalForces` routes each received `ContactWrench` to the held wrench or to the packets and sums the sources
 in a fixed order. After a docking capture (`DockingEngine`) the contact between the two members is internal to
@@ -25,7 +28,9 @@ from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
+from services.core.attitude import quaternion_to_matrix
 from services.core.push import Push, PushSchedule
+from services.core.rendezvous import GuidanceCommand, RendezvousGuidance
 from services.ods.wrench_input import ContactPackets, WrenchInput
 
 if TYPE_CHECKING:
@@ -126,15 +131,93 @@ class ScriptedPushes(ForceSource):
         return bool(np.count_nonzero(pf))
 
 
-class ExternalForces:
-    """The force sources of a run, summed in a fixed order (held wrench, scripted pushes, contact packets)."""
+#: The engine's state as the guidance reads it: per satellite (position, velocity, orientation xyzw, rate) in R
+#: (`OdsEngine.rows`).
+EngineRows = Callable[[], list[tuple[list[float], list[float], list[float], list[float]]]]
 
-    def __init__(self, sources: Sequence[ForceSource], held: HeldContactWrench, packets: ContactPacketSource) -> None:
+
+class ThrusterSource(ForceSource):
+    """The thrust of every guided chaser: at each guidance period's first step the guidance reads the chaser's
+    state relative to its passive target (the engine's, at that instant) and commands a force held constant over
+    the period; every command is kept for publishing (`take_commands`). Thrust acts at the COM: no torque."""
+
+    name = "thrusters"
+    #: Commands kept for the ODS to publish between two of its ticks (a catch-up of 200 steps makes at most a few).
+    MAX_PENDING = 64
+
+    def __init__(self, plan: OdsPlan) -> None:
+        self.step_s = plan.step_s
+        self.chasers: list[tuple[int, int, RendezvousGuidance, int]] = []
+        for ci, ti in plan.chasers:
+            sp = plan.satellites[ci]
+            assert sp.guidance is not None and sp.thrusters is not None  # `chasers` lists only guided ones
+            steps = max(1, round(sp.guidance.period_s / plan.step_s))
+            self.chasers.append((ci, ti, RendezvousGuidance(sp.guidance, sp.thrusters, sp.spec.mass_kg), steps))
+        self.ids = [s.id for s in plan.satellites]
+        self.targets = {ci: self.ids[ti] for ci, ti, _, _ in self.chasers}
+        self.force = np.zeros((len(plan.satellites), 3))
+        #: (chaser index, command) of every period decided since the last `take_commands`
+        self.pending: list[tuple[int, GuidanceCommand]] = []
+        self.dropped = 0
+        self.state: EngineRows | None = None
+
+    def add(self, t0_s: float, step_s: float, force: np.ndarray, torque: np.ndarray) -> bool:
+        """At a guidance period's first step decide each chaser's thrust; add the thrust held over this step."""
+        if not self.chasers:
+            return False
+        k = round(t0_s / self.step_s)
+        rows = None
+        for ci, ti, guidance, steps in self.chasers:
+            if k % steps:
+                continue
+            if rows is None:
+                if self.state is None:
+                    raise RuntimeError("ThrusterSource: no engine state bound (ExternalForces.bind_state)")
+                rows = self.state()
+            (pc, vc, qc, _), (pt, vt, _, _) = rows[ci], rows[ti]
+            cmd = guidance.update(k * self.step_s, np.subtract(pc, pt), np.subtract(vc, vt),
+                                  quaternion_to_matrix(np.asarray(qc, float)))
+            self.force[ci] = cmd.force_R
+            if len(self.pending) < self.MAX_PENDING:
+                self.pending.append((ci, cmd))
+            else:
+                self.dropped += 1
+        np.add(force, self.force, out=force)
+        # thrust is piecewise constant over whole guidance periods, not a force loop like a contact: the states
+        # stay at `publish_hz` (they carry the acceleration the thrust gives, which the controllers predict with)
+        return False
+
+    def take_commands(self) -> list[tuple[int, GuidanceCommand]]:
+        """The commands decided since the last call (for the ODS to publish on `emu/sat/{sat}/thrust`)."""
+        out, self.pending = self.pending, []
+        return out
+
+    def reset(self) -> None:
+        """Every chaser back to the start of its transfer, no thrust."""
+        for _, _, guidance, _ in self.chasers:
+            guidance.reset()
+        self.force[:] = 0.0
+        self.pending = []
+
+
+class ExternalForces:
+    """The force sources of a run, summed in a fixed order (held wrench, scripted pushes, contact packets,
+    thrusters)."""
+
+    def __init__(self, sources: Sequence[ForceSource], held: HeldContactWrench, packets: ContactPacketSource,
+                 thrusters: ThrusterSource | None = None) -> None:
         self.sources = list(sources)
         self.held, self.packets = held, packets
+        self.thrusters = thrusters
         #: satellite index -> the id it is latched to in a docked stack ("" while free): set by the ODS from its
         #: engine (`DockingEngine.partner_of`)
         self.docked_with: Callable[[int], str] = _free
+
+    def bind_state(self, rows: EngineRows) -> None:
+        """Where the guidance reads the satellites' state: the engine's `rows` (the ODS and `replay --resimulate`
+        bind their engine, and re-bind when they replace it)."""
+        if self.thrusters is not None:
+            self.thrusters.state = rows
 
     def awaited_packets(self, in_contact: Sequence[bool]) -> list[int]:
         """Satellites in an emulated contact whose next packet has not arrived yet (the ODS holds the step for
@@ -184,8 +267,13 @@ def _free(index: int) -> str:
 
 
 def external_forces(plan: OdsPlan) -> ExternalForces:
-    """The force sources of an ODS plan: held contact wrench, scripted pushes the ODS applies, contact packets."""
+    """The force sources of an ODS plan: held contact wrench, scripted pushes the ODS applies, contact packets,
+    the chasers' thrusters (if the plan has any: bind the engine's state with `bind_state`)."""
     n = len(plan.satellites)
     held = HeldContactWrench(WrenchInput(n, plan.wrench_timeout_s, plan.force_scale, plan.torque_scale))
     packets = ContactPacketSource(ContactPackets(n, plan.force_scale, plan.torque_scale), n)
-    return ExternalForces([held, ScriptedPushes(plan.direct_pushes), packets], held, packets)
+    sources: list[ForceSource] = [held, ScriptedPushes(plan.direct_pushes), packets]
+    thrusters = ThrusterSource(plan) if plan.chasers else None
+    if thrusters is not None:
+        sources.append(thrusters)
+    return ExternalForces(sources, held, packets, thrusters)

@@ -36,6 +36,7 @@ from services.interfaces.messages import (
     OdsControlRequest,
     RobotState,
     SatelliteState,
+    Thrust,
     Time,
     Twist,
     Vector3,
@@ -96,6 +97,7 @@ class OdsNode(Node):
         self._inboxes: dict[str, Inbox[ContactWrench]] = {}
         self._all_inboxes: dict[str, Inbox[ContactWrench]] = {}
         self._pubs: dict[str, Publisher] = {}
+        self._thrust_pubs: dict[str, Publisher] = {}
         self._robot_states: dict[str, Latest[RobotState]] = {}
         self.pause_reason = ""
         #: Start by itself once every peer is alive (`orbitemu ods --start`).
@@ -136,6 +138,8 @@ class OdsNode(Node):
         self.forces = external_forces(plan)
         if isinstance(self.engine, DockingEngine):  # docked members: their mutual contact is internal
             self.forces.docked_with = self.engine.partner_of
+        # the chasers' guidance reads the engine in use (a start from the robots' TCPs replaces it)
+        self.forces.bind_state(lambda: self.engine.rows())
         self.wrenches = self.forces.held.input
         self.packets = self.forces.packets.packets
         self.peers = [Peer(service, ident) for service, ident in plan.peers]
@@ -149,6 +153,9 @@ class OdsNode(Node):
         for s in plan.satellites:
             if s.id not in self._pubs:
                 self._pubs[s.id] = self.bus.publisher(self.keys.sat_state(s.id))
+            if s.guidance is not None and s.id not in self._thrust_pubs:
+                self._thrust_pubs[s.id] = self.bus.publisher(self.keys.sat_thrust(s.id))
+        self.thrust_phase = {s.id: "transfer" for s in plan.satellites if s.guidance is not None}
         self._sat_index = {s.id: i for i, s in enumerate(plan.satellites)}
         self._robots()  # the robots' states (their re-convergence on resume)
         #: a recorded run (`orbitemu up --record`) also needs a live recorder: gates start/resume, lost → pause
@@ -472,6 +479,8 @@ class OdsNode(Node):
                     self._last_active_ns = now_ns
                 self.engine.step(self._applied_f, self._applied_t)
                 self._steps_done += 1
+        if self.forces.thrusters is not None:
+            self._publish_thrust(now_ns)
         active = now_ns - self._last_active_ns < ACTIVE_WRENCH_HOLD_S * 1e9
         if active or now_ns >= self._next_pub_ns:
             self._publish(now_ns)
@@ -542,6 +551,23 @@ class OdsNode(Node):
                 docked_with=partner(i),
             )
             self._pubs[sat_id].put(msg)
+
+    def _publish_thrust(self, now_ns: int) -> None:
+        """Every guidance period decided over this tick's steps, on `emu/sat/{sat}/thrust` (services.ods.forces)."""
+        th = self.forces.thrusters
+        assert th is not None
+        stamp = Time.from_ns(now_ns)
+        for ci, cmd in th.take_commands():
+            sat_id = self.engine.ids[ci]
+            self.thrust_phase[sat_id] = cmd.phase
+            arrival = cmd.arrival_error_m
+            self._thrust_pubs[sat_id].put(Thrust(
+                timestamp=stamp, sat_id=sat_id, target_id=th.targets[ci], scenario_time_s=cmd.time_s,
+                period_s=cmd.period_s, phase=cmd.phase,  # type: ignore[arg-type]  # one of PHASES
+                force=Vector3.of(cmd.force_R), force_body=Vector3.of(cmd.force_body),
+                commanded_impulse=Vector3.of(cmd.commanded_impulse_body), delta_v_used_mps=cmd.delta_v_used_mps,
+                reference_error=Vector3.of(cmd.reference_error_m),
+                arrival_error=None if arrival is None else Vector3.of(arrival)))
 
     def _accelerations(self, time_s: float, rows: list) -> tuple[list[list[float]], list[list[float]]]:
         """Accelerations published with the states (services.ods.acceleration), as plain floats per satellite."""
@@ -629,6 +655,10 @@ class OdsNode(Node):
         details["estop"] = self.estop_engaged
         details["estop_freeze_lag_s"] = round(self.estop_freeze_lag_s, 6)
         details["reconvergences"] = self.reconvergences
+        for sat_id, phase in self.thrust_phase.items():
+            details[f"guidance_{sat_id}"] = phase
+        if self.forces.thrusters is not None and self.forces.thrusters.dropped:
+            details["thrust_commands_dropped"] = self.forces.thrusters.dropped
         missing = self.missing_peers()
         if missing:
             details["missing"] = ", ".join(missing)

@@ -183,6 +183,7 @@ def resimulate(rec: Recording, plan: RunPlan | None = None) -> dict[str, Deviati
     forces = external_forces(ods)
     if isinstance(engine, DockingEngine):
         forces.docked_with = engine.partner_of
+    forces.bind_state(engine.rows)  # a chaser's guidance flies it again from the re-simulated states
     applied_f, applied_t = np.zeros((n, 3)), np.zeros((n, 3))
     t0 = rec.t0_ns
     # recorded running states: scenario time ↔ wall stamp, and the values to compare with

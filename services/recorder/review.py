@@ -6,7 +6,9 @@ Figures (PNG, matplotlib Agg), every satellite of the recording:
 - `velocity.png` — desired (ODS) vs actual (robot TCP) velocity in R (Fig. 9);
 - `position.png` — desired vs actual position in R (Fig. 10);
 - `isochronous_error.png` — actual − desired at equal time stamps, per axis and norm (Fig. 11);
-- `attitude.png` — rotation isochronous error and angular velocity desired vs actual (attitude, eqs. 4–7).
+- `attitude.png` — rotation isochronous error and angular velocity desired vs actual (attitude, eqs. 4–7);
+- `thrust.png` — a rendezvous chaser's thrust per body axis, its Δv used and its error to the hold / stand-off
+  point, with the guidance phases shaded (only when the recording has `emu/sat/{sat}/thrust`).
 `--against TWIN.mcap` adds the run-vs-twin overlays and difference table (services.recorder.against).
 Spans where a robot held position are shaded. The metrics (services.recorder.metrics) are printed and saved as
 `metrics.csv` (flat table, with the simulation's own numbers beside them when the recording carries the
@@ -191,6 +193,58 @@ def attitude_figure(rec: Recording, out: Path) -> tuple[Path, dict[str, float]]:
     return path, am.attitude_metrics(sats, robots)
 
 
+_PHASE_COLOURS = {"transfer": "tab:blue", "coast": "tab:gray", "hold": "tab:green", "approach": "tab:orange",
+                  "standoff": "tab:purple"}
+
+
+def thrust_figure(rec: Recording, out: Path) -> tuple[Path | None, dict[str, float], dict[str, Any]]:
+    """`thrust.png` (per chaser: force per body axis with its limits' reach, Δv used, reference error) and the
+    thrust metrics (`services.recorder.thrust_metrics`); (None, {}, {}) without thrust channels."""
+    from services.recorder import thrust_metrics as tm
+
+    msgs = [x for c in rec.of_type(m.Thrust).values() for x in c.messages]
+    if not msgs:
+        return None, {}, {}
+    series = tm.thrust_series(sorted(msgs, key=lambda x: (x.sat_id, x.scenario_time_s)))
+    metrics = {sat: s.metrics() for sat, s in sorted(series.items())}
+    plt = _plt()
+    n = len(series)
+    fig, axs = plt.subplots(3, n, figsize=(6.5 * n, 8), squeeze=False, sharex=True)
+    colors = ("tab:blue", "tab:orange", "tab:green")
+    for j, (sat, s) in enumerate(sorted(series.items())):
+        t = np.asarray(s.t_s)
+        fb = np.asarray(s.force_body).reshape(-1, 3)
+        t_step = np.r_[t, t[-1] + (t[1] - t[0] if t.size > 1 else 0.1)] if t.size else t
+        for i, a in enumerate(AXES):  # a period's force is held over the period: steps
+            axs[0, j].stairs(fb[:, i], t_step, color=colors[i], lw=1, label=f"F{a} (body)")
+        axs[0, j].set_ylabel("thrust [N]")
+        axs[0, j].set_title(f"{sat}: thrust per body axis (Δv used {metrics[sat]['dv_used_mps']:.4f} m/s)")
+        axs[1, j].plot(t, s.dv_used, color="k", lw=1.2)
+        axs[1, j].set_ylabel("Δv used [m/s]")
+        err = metrics[sat]["hold_point_error_m"]
+        axs[2, j].semilogy(t, np.maximum(np.asarray(s.reference_error), 1e-6) * 1e3, color="tab:red", lw=1)
+        axs[2, j].set_ylabel("error to reference [mm]")
+        axs[2, j].set_title(f"hold-point error at arrival {err * 1e3:.3f} mm" if math.isfinite(err) else "")
+        axs[2, j].set_xlabel("scenario time [s]")
+        start = 0
+        for k in range(1, len(s.phase) + 1):  # shade the phases
+            if k == len(s.phase) or s.phase[k] != s.phase[start]:
+                end = t_step[k] if k < t_step.size else t_step[-1]
+                for ax in axs[:, j]:
+                    ax.axvspan(t[start], end, color=_PHASE_COLOURS.get(s.phase[start], "k"), alpha=0.08, lw=0)
+                axs[0, j].text(t[start], 1.0, s.phase[start], transform=axs[0, j].get_xaxis_transform(),
+                               fontsize=7, va="bottom")
+                start = k
+        for ax in axs[:, j]:
+            ax.grid(alpha=0.3)
+        axs[0, j].legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    path = out / "thrust.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path, tm.flat(metrics), metrics
+
+
 def simulate_comparison(rec: Recording, flat: dict[str, float]) -> dict[str, tuple[float, float, bool]]:
     """key → (review value, simulate value, equal within `SIMULATE_MATCH_RTOL`) for the keys both have."""
     sim = rec.metadata.get(SIMULATE_METRICS_METADATA, {})
@@ -246,11 +300,15 @@ def review(path: str | Path, out: str | Path | None = None, export: bool = False
     inputs = rec.metrics_inputs()
     res = mt.compute_metrics(inputs, impact_threshold_n=impact_threshold_n)
     flat = res.flat()
-    comparison = simulate_comparison(rec, flat)
     pngs = figures(inputs, res, outdir)
     att_png, att_flat = attitude_figure(rec, outdir)
     pngs.append(att_png)
     flat.update(att_flat)
+    thrust_png, thrust_flat, thrust = thrust_figure(rec, outdir)
+    if thrust_png is not None:
+        pngs.append(thrust_png)
+        flat.update(thrust_flat)
+    comparison = simulate_comparison(rec, flat)
     with open(outdir / "metrics.csv", "w", newline="") as f:
         wr = csv.writer(f)
         wr.writerow(["metric", "value", "simulate", "match"])
@@ -262,7 +320,7 @@ def review(path: str | Path, out: str | Path | None = None, export: bool = False
         "truncated": [str(r.path) for r in rec.truncated],
         "channels": {k: len(c) for k, c in rec.channels.items()},
         "expected_restitution": inputs.expected_restitution,
-        "metrics": res.to_dict(),
+        "metrics": {**res.to_dict(), **({"thrust": thrust} if thrust else {})},
         "flat": mt._clean(flat),
         "simulate_comparison": {k: {"review": v[0], "simulate": v[1], "match": v[2]} for k, v in comparison.items()},
         "figures": [str(p) for p in pngs],
