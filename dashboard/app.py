@@ -64,6 +64,7 @@ from services.interfaces.messages import (
     SensorCommandReply,
     SensorCommandRequest,
     ServiceStatus,
+    Thrust,
     Time,
 )
 from services.interfaces.scenario import SCENARIO_DIR, list_scenarios
@@ -90,6 +91,8 @@ HOUSEKEEPING_PERIOD_S = 0.5
 VERSIONS_PERIOD_S = 2.0
 #: A contact wrench older than this is not drawn [s].
 WRENCH_DISPLAY_TIMEOUT_S = 0.5
+#: A chaser's thrust older than this [s] is not drawn (the guidance publishes one per period, 10 Hz).
+THRUST_DISPLAY_TIMEOUT_S = 0.5
 #: Trail length (segments per satellite) and minimum spacing [m].
 TRAIL_SEGMENTS, TRAIL_STEP_M = 300, 0.003
 #: Rust-side ring depths per key: robot states (newest only), ODS states (100 Hz: ~0.3 s), wrenches (500 Hz: ~0.25 s).
@@ -426,7 +429,10 @@ class Dashboard:
                               WRENCH_RING),
             # newest raw reading per sensor, read by the 2 Hz health update
             "raw": Sampler(session, [k.ft_raw(s) for s in plan.sensors], RawWrench, 1),
+            # newest thrust per chaser (10 Hz guidance periods): the arrow and the Run tab's line
+            "thrust": Sampler(session, [k.sat_thrust(s) for s in plan.thrusters], Thrust, 1),
         }
+        self.thrust_latest: dict[str, tuple[Thrust, float]] = {}
 
     # ---- GUI --------------------------------------------------------------------------------------------------
     def _build_static_gui(self) -> None:
@@ -519,6 +525,13 @@ class Dashboard:
                     ab = gui.add_button(f"Abort approach ({rid})", color="red")
                     ab.on_click(_clicked(lambda r: self.approach_command(r, "abort"), rid))
                     self.approach_replies[rid] = gui.add_text(f"Approach reply ({rid})", "", disabled=True)
+        self.thrust_md: dict[str, Any] = {}
+        with self.tab_run:
+            for sat in self.plan.thrusters:
+                folder = gui.add_folder(f"Thrust {sat} (guidance)")
+                self.gui_dynamic.append(folder)
+                with folder:
+                    self.thrust_md[sat] = gui.add_markdown(mp.thrust_summary(None))
         with self.tab_sensors:
             folder = gui.add_folder("Operator push / tare")
             self.gui_dynamic.append(folder)
@@ -869,6 +882,8 @@ class Dashboard:
                 self._dirty_robots.add(m.robot_id)
                 if m.sat_id in self.plots:
                     self.plots[m.sat_id].on_robot_state(m)
+        for m in self.samplers["thrust"].drain():
+            self.thrust_latest[m.sat_id] = (m, now)
         for m in self.samplers["wrench"].drain():
             self.health.on_contact_wrench(m, now)
             if m.sat_id in self.plots:
@@ -948,11 +963,14 @@ class Dashboard:
             com = self._mockup_position(s)
             w = self.wrench_latest.get(s.sat_id)
             force = np.zeros(3)
+            arrow = style
             if w is not None and now - w[1] <= WRENCH_DISPLAY_TIMEOUT_S:
                 force = layout.lab_vector_of_R(vec(w[0].wrench.force))
-            seg, colour, mag = mp.force_arrow(com, force, style)
+            elif (th := self.thrust_latest.get(s.sat_id)) is not None and now - th[1] <= THRUST_DISPLAY_TIMEOUT_S:
+                force, arrow = layout.lab_vector_of_R(vec(th[0].force)), mp.THRUST_ARROW  # a chaser's thrust
+            seg, colour, mag = mp.force_arrow(com, force, arrow)
             pts[i], cols[i] = seg, colour
-            any_force = any_force or mag >= style.min_force_n
+            any_force = any_force or mag >= arrow.min_force_n
         if any_force or self._arrows_shown or moved:
             frame.arrows = (pts.astype(np.float32), cols)
             self._arrows_shown = any_force
@@ -990,6 +1008,11 @@ class Dashboard:
                 self.health.on_raw_wrench(raw, now)
             rows = self.health.rows(now)
             approach = {rid: approach_text(self.robot_latest.get(rid)) for rid in getattr(self, "approach_md", {})}
+            thrust = {sat: mp.thrust_summary(x[0] if (x := self.thrust_latest.get(sat)) else None)
+                      for sat in getattr(self, "thrust_md", {})}
+        for sat, text in thrust.items():
+            if self.thrust_md[sat].content != text:
+                self.thrust_md[sat].content = text
         for rid, text in approach.items():
             if self.approach_md[rid].content != text:
                 self.approach_md[rid].content = text

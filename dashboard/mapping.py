@@ -29,6 +29,7 @@ from services.interfaces.messages import (
     RobotState,
     SatelliteState,
     ServiceStatus,
+    Thrust,
 )
 from services.plan import DashboardPlan
 
@@ -279,6 +280,25 @@ def force_arrow(
         return np.stack([start, start]), force_colour(0.0, style.full_scale_n), mag
     length = min(mag * style.m_per_n, style.max_length_m)
     return np.stack([start, start + f / mag * length]), force_colour(mag, style.full_scale_n), mag
+
+
+#: A chaser's thrust (0.001–0.1 N, `emu/sat/{sat}/thrust`) drawn at its mockup: 1 m per newton (0.1 N = 10 cm),
+#: full colour at 0.1 N, anything non-zero shown (a minimum impulse bit spread over a period is 0.01 N).
+THRUST_ARROW = ArrowStyle(m_per_n=1.0, max_length_m=0.3, full_scale_n=0.1, min_force_n=1e-6)
+
+
+def thrust_summary(msg: Thrust | None) -> str:
+    """One markdown line per chaser: guidance phase, thrust (R axes), Δv used, error to the phase's reference
+    and the hold-point error at arrival."""
+    if msg is None:
+        return "no thrust yet"
+    f = msg.force
+    err = float(np.linalg.norm(msg.reference_error.to_list()))
+    text = (f"**{msg.phase}** · t = {msg.scenario_time_s:.1f} s · F = ({f.x:+.3f}, {f.y:+.3f}, {f.z:+.3f}) N · "
+            f"Δv used {msg.delta_v_used_mps:.4f} m/s · error {err * 1e3:.1f} mm")
+    if msg.arrival_error is not None:
+        text += f" · hold-point error {float(np.linalg.norm(msg.arrival_error.to_list())) * 1e3:.2f} mm"
+    return text
 
 
 # ---------------------------------------------------------------------------------------------------------------
