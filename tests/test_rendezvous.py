@@ -9,6 +9,7 @@ robots; one live `up --headless` run.
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from pathlib import Path
@@ -155,7 +156,8 @@ class OdsRun:
 
 
 IDEAL = (TEXT.replace("max_force_n = [0.1, 0.1, 0.1]", "max_force_n = [10.0, 10.0, 10.0]")
-         .replace("min_impulse_ns = 0.001", "min_impulse_ns = 0.0").replace("deadband_mps = 0.0001", "deadband_mps = 0.0"))
+         .replace("min_impulse_ns = 0.001", "min_impulse_ns = 0.0")
+         .replace("deadband_mps = 0.0001", "deadband_mps = 0.0"))
 
 
 @pytest.fixture(scope="module")
@@ -254,7 +256,7 @@ def test_the_guidance_runs_its_phases_in_order_to_the_standoff(shipped: OdsRun) 
     lateral = max(float(np.hypot(r[1], r[2])) for r in approach)
     assert lateral < 0.005, lateral
     xs = [r[0] for r in approach]
-    assert all(b >= a - 1e-3 for a, b in zip(xs, xs[1:], strict=False))  # closing monotonically (upwards, +x)
+    assert all(b >= a - 1e-3 for a, b in itertools.pairwise(xs))  # closing monotonically (upwards, +x)
 
 
 def test_the_whole_run_stays_inside_the_robots_workspace(shipped: OdsRun) -> None:
