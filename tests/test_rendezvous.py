@@ -259,6 +259,21 @@ def test_the_guidance_runs_its_phases_in_order_to_the_standoff(shipped: OdsRun) 
     assert all(b >= a - 1e-3 for a, b in itertools.pairwise(xs))  # closing monotonically (upwards, +x)
 
 
+def test_a_v_bar_approach_flies_the_same_phases_along_y() -> None:
+    """The V-bar variant (hold point 0.35 m behind the target on the along-track axis, a natural CW equilibrium):
+    the same phase order, a straight line along y to the stand-off 0.25 m behind it."""
+    text = (TEXT.replace("hold_point_m = [-0.35, 0.0, 0.0]", "hold_point_m = [0.0, -0.35, 0.0]")
+            .replace('approach = "r_bar"', 'approach = "v_bar"'))
+    run = OdsRun(text, SC.scenario.duration_s)
+    phases = [m.phase for m in run.thrust()]
+    assert [p for i, p in enumerate(phases) if i == 0 or phases[i - 1] != p] == [
+        "transfer", "coast", "hold", "approach", "standoff"]
+    approach = [run.relative_at(m.scenario_time_s) for m in run.thrust() if m.phase == "approach"]
+    assert max(float(np.hypot(r[0], r[2])) for r in approach) < 0.005  # on the V-bar line
+    assert np.linalg.norm(run.relative_at(SC.scenario.duration_s) - np.array([0.0, -0.25, 0.0])) < 0.005
+    assert all(np.all(np.abs(m.force_body.to_list()) <= LIMIT_N) for m in run.thrust())
+
+
 def test_the_whole_run_stays_inside_the_robots_workspace(shipped: OdsRun) -> None:
     """Every published pose of both satellites, in its robot's base frame, is inside that robot's workspace box
     (the controllers' safety limit; their reach with IK is checked in `simulate`, below)."""
@@ -355,6 +370,17 @@ def test_simulate_records_the_thrust_and_review_shows_it(reviewed: tuple[dict, d
     for k, (r, s) in {k: (v["review"], v["simulate"]) for k, v in rev["simulate_comparison"].items()}.items():
         if k.startswith("thrust."):
             assert r == pytest.approx(s, rel=1e-9), k
+
+
+def test_the_recorded_run_resimulates_exactly(reviewed: tuple[dict, dict, Path]) -> None:
+    """`replay --resimulate`: the engine and the same force sources, the guidance flying again from the
+    re-simulated states, give the recorded states exactly (the thrust is a function of the states alone)."""
+    from services.recorder.reading import load_recording
+    from services.recorder.replay import resimulate
+
+    dev = resimulate(load_recording(reviewed[2]))
+    for sat in (CHASER, TARGET):
+        assert dev[sat].samples > 1000 and dev[sat].pos_max_m < 1e-12, dev[sat]
 
 
 def test_the_robots_follow_the_whole_rendezvous(reviewed: tuple[dict, dict, Path]) -> None:
