@@ -441,11 +441,14 @@ def test_the_dashboard_shows_the_thrust() -> None:
 
 
 @pytest.mark.live
-def test_live_rendezvous_flies_its_phases_within_the_limits() -> None:
-    """`up rendezvous --headless` end to end: the ODS publishes the thrust, within its limits, through every phase to
-    the stand-off; the chaser's motion follows its thrust. Asserted only what load cannot change: message
-    content and the phase order (no timing)."""
-    with running_up("rendezvous") as (_, tap, _ep):
+def test_live_rendezvous_flies_its_phases_within_the_limits(tmp_path: Path) -> None:
+    """`up rendezvous --headless --record` end to end: the ODS publishes the thrust, within its limits, through every
+    phase to the stand-off; the chaser's motion follows its thrust; the recorder keeps the thrust and review plots
+    it. Asserted only what load cannot change: message content and the phase order (no timing)."""
+    from services.recorder.review import review
+
+    path = tmp_path / "live_rendezvous.mcap"
+    with running_up("rendezvous", "--record", str(path)) as (_, tap, _ep):
         tap.start()
         wait_until(lambda: (m := tap.last(f"emu/sat/{CHASER}/thrust")) is not None and m.phase == "standoff", 240,
                    "the chaser to reach its stand-off")
@@ -472,3 +475,8 @@ def test_live_rendezvous_flies_its_phases_within_the_limits() -> None:
     running = [r for r in robots if r.timestamp.to_s() >= chaser[0].timestamp.to_s()]
     holds = {r.hold_reason for r in running if r.mode != "tracking"}
     assert sum(r.mode == "tracking" for r in running) >= 100 and holds <= {"stale_target"}, holds
+    rev = review(path, tmp_path / "review", quiet=True)  # the recorder stopped with `up`: a complete file
+    assert rev["channels"][f"emu/sat/{CHASER}/thrust"] >= 0.9 * len(thrust)  # as many as the tap (DROP streams)
+    assert rev["metrics"]["thrust"][CHASER]["phases"] == seen
+    assert any(f.endswith("thrust.png") for f in rev["figures"])
+    assert rev["flat"][f"thrust.{CHASER}.max_force_x_n"] <= LIMIT_N
