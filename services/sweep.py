@@ -30,7 +30,8 @@ from services.sweep_grid import Axis, Point, base_document, build_axes, grid_poi
 
 #: Headline metrics of the table, in column order (docs/scenarios.md defines each).
 METRICS = ("restitution", "expected_restitution", "approach_speed_mps", "separation_speed_mps", "impulse_ns",
-           "peak_force_n", "tracking_pos_rms_m", "tracking_pos_max_m", "hold_time_s", "captured")
+           "peak_force_n", "tracking_pos_rms_m", "tracking_pos_max_m", "hold_time_s", "captured",
+           "hold_point_error_m", "dv_used_mps")
 
 
 @dataclass
@@ -50,7 +51,9 @@ def headline(summary: dict[str, Any]) -> dict[str, Any]:
 
     restitution etc.: the first collision's (metrics.Collision); impulse_ns and peak_force_n: the largest over
     the satellites' impacts; tracking_*: the worst satellite's isochronous position error; hold_time_s: the
-    robots' total; captured: whether a docking capture happened (`captures` in the metrics)."""
+    robots' total; captured: whether a docking capture happened (`captures` in the metrics); hold_point_error_m
+    and dv_used_mps: a rendezvous chaser's arrival error at its hold point and Δv used (the largest over chasers;
+    `thrust` in the metrics, docs/rendezvous.md)."""
     m = summary.get("metrics") or {}
     out: dict[str, Any] = dict.fromkeys(METRICS, math.nan)
     cols = m.get("collisions") or []
@@ -71,6 +74,10 @@ def headline(summary: dict[str, Any]) -> dict[str, Any]:
         out["tracking_pos_max_m"] = max(_num(t["position_m"]["max"]) for t in tr.values())
     out["hold_time_s"] = sum(float(h["t_end_s"]) - float(h["t_start_s"]) for h in m.get("holds") or [])
     out["captured"] = "yes" if m.get("captures") else "no"
+    thrust = m.get("thrust") or {}
+    if thrust:
+        out["hold_point_error_m"] = max(_num(t.get("hold_point_error_m")) for t in thrust.values())
+        out["dv_used_mps"] = max(_num(t.get("dv_used_mps")) for t in thrust.values())
     return out
 
 
