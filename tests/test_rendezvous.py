@@ -338,6 +338,27 @@ def test_bad_thruster_and_guidance_tables_fail_naming_the_key(case: str, old: st
     assert reason in exc.value.reason, str(exc.value)
 
 
+def test_the_run_plan_carries_the_chaser() -> None:
+    """The decisions are the plan's: the thruster model and guidance on the chaser's SatellitePlan (its period on the
+    ODS step grid, Ω of the compressed orbit), the pairing in OdsPlan.chasers, the thrust display in the
+    dashboard's plan; the ODS builds its force source from that alone."""
+    plan = plan_of(TEXT)
+    ods = plan.ods
+    assert ods.omega_radps == OMEGA and ods.chasers == [(1, 0)]
+    sp = ods.satellites[1]
+    assert sp.thrusters is not None and sp.thrusters.max_force_n == (LIMIT_N,) * 3
+    assert sp.thrusters.min_impulse_ns == BIT_NS and sp.thrusters.deadband_mps == DEADBAND
+    assert sp.guidance is not None and sp.guidance_target == TARGET
+    assert sp.guidance.period_s == pytest.approx(PERIOD) and sp.guidance.omega_radps == OMEGA
+    assert sp.guidance.hold_point_m == tuple(HOLD) and sp.guidance.axis == "r_bar"
+    assert ods.satellites[0].guidance is None and plan.dashboard.thrusters == (CHASER,)
+    from services.ods.forces import ThrusterSource, external_forces
+
+    forces = external_forces(ods)
+    assert isinstance(forces.thrusters, ThrusterSource) and forces.thrusters in forces.sources
+    assert forces.thrusters.chasers[0][3] == 100  # ODS steps per guidance period
+
+
 def test_time_scale_with_thrusters_is_refused_naming_the_key() -> None:
     text = TEXT.replace("publish_hz = 100.0", "publish_hz = 100.0\ntime_scale = 10.0")
     with pytest.raises(ConfigError) as exc:
