@@ -609,6 +609,78 @@ class HealthRow:
         return HEALTH_COLOURS[self.state]
 
 
+#: Window of the deadline-miss fraction the health panel shows [s]: the present, not the count since start.
+MISS_WINDOW_S = 10.0
+
+
+@dataclass(frozen=True)
+class LoopSample:
+    """A loop's counters at one instant, from one `ServiceStatus`: its own time stamp [s], cycles run, slots
+    skipped and deadline misses (skipped slots included, as `FixedRateLoop` counts them)."""
+
+    t_s: float
+    cycles: int
+    skipped: int
+    misses: int
+
+    @classmethod
+    def of(cls, msg: ServiceStatus) -> LoopSample:
+        """The counters of a status message (`loop_skipped` from its details; a bad value counts as 0)."""
+        skipped = msg.details.get("loop_skipped", 0)
+        return cls(msg.timestamp.to_s(), msg.cycles, skipped if isinstance(skipped, int) else 0, msg.deadline_misses)
+
+
+def windowed_miss_fraction(history: Sequence[LoopSample],
+                           window_s: float = MISS_WINDOW_S) -> tuple[float, float] | None:
+    """(fraction of due cycles that missed their deadline, span [s]) between the newest sample and the newest one
+    at least `window_s` older (the oldest one while the history is shorter); None without two samples or
+    without a due cycle in between. Due cycles = cycles run + slots skipped; misses include the skipped slots."""
+    if len(history) < 2:
+        return None
+    last = history[-1]
+    base = history[0]
+    for s in reversed(history[:-1]):
+        if last.t_s - s.t_s >= window_s:
+            base = s
+            break
+    due = (last.cycles - base.cycles) + (last.skipped - base.skipped)
+    if due <= 0:
+        return None
+    misses = max(0, last.misses - base.misses)
+    return min(1.0, misses / due), last.t_s - base.t_s
+
+
+class MissWindow:
+    """The recent history of one loop's counters (`LoopSample`s) for `windowed_miss_fraction`: samples older than
+    the window (but the newest such one, the baseline) are dropped; a counter going backwards (the service
+    restarted) or a clock going backwards starts the history afresh."""
+
+    def __init__(self, window_s: float = MISS_WINDOW_S, max_samples: int = 256) -> None:
+        self.window_s = window_s
+        self._h: deque[LoopSample] = deque(maxlen=max_samples)
+
+    def add(self, msg: ServiceStatus) -> None:
+        """Take the counters of a status message."""
+        s = LoopSample.of(msg)
+        if self._h:
+            last = self._h[-1]
+            if s.t_s <= last.t_s or s.cycles < last.cycles or s.misses < last.misses or s.skipped < last.skipped:
+                if s.t_s == last.t_s and s == last:
+                    return  # the same message twice
+                self._h.clear()
+        self._h.append(s)
+        while len(self._h) > 2 and s.t_s - self._h[1].t_s >= self.window_s:
+            self._h.popleft()
+
+    def clear(self) -> None:
+        """Forget the history (the service went away)."""
+        self._h.clear()
+
+    def fraction(self) -> tuple[float, float] | None:
+        """(miss fraction, span [s]) over the last `window_s` (see `windowed_miss_fraction`)."""
+        return windowed_miss_fraction(list(self._h), self.window_s)
+
+
 @dataclass
 class _Peer:
     alive: bool = False
@@ -619,6 +691,7 @@ class _Peer:
     robot: RobotState | None = None
     raw: RawWrench | None = None
     contact: ContactWrench | None = None
+    misses: MissWindow = field(default_factory=MissWindow)
 
 
 def expected_services(plan: DashboardPlan | None, with_recorder: bool = True) -> list[tuple[str, str]]:
@@ -665,6 +738,7 @@ class HealthTracker:
         if up:
             if not p.alive:
                 p.since_s, p.last_activity_s, p.status = now_s, -math.inf, None
+                p.misses.clear()
             p.alive = True
         else:
             if p.alive or not p.ever_alive:
@@ -676,6 +750,8 @@ class HealthTracker:
         """A `ServiceStatus` arrived."""
         p = self._peer(msg.service, msg.id)
         p.status, p.last_activity_s = msg, now_s
+        if msg.loop_hz and msg.cycles:
+            p.misses.add(msg)
 
     def on_robot_state(self, msg: RobotState, now_s: float) -> None:
         """A controller's robot state arrived (mode, hold reason, overruns, latency)."""
@@ -737,14 +813,26 @@ class HealthTracker:
                 parts.append(f"{s.loop_hz:.0f} Hz")
             if s.overruns and not (service == "controller" and p.robot is not None):  # the robot state has them
                 parts.append(f"overruns {s.overruns}")
-            if s.deadline_misses:
-                parts.append(f"deadline misses {s.deadline_misses} of {s.cycles}")
+            parts.extend(miss_summary(p.misses.fraction(), s.deadline_misses, s.cycles, p.misses.window_s))
             if s.max_lateness_s:
                 parts.append(f"max late {s.max_lateness_s * 1e3:.1f} ms")
             for k in ("cpu_percent", "render_hz"):
                 if k in s.details:
                     parts.append(f"{k.replace('_', ' ')} {s.details[k]}")
         return " · ".join(parts) if parts else "alive (no status yet)"
+
+
+def miss_summary(recent: tuple[float, float] | None, misses: int, cycles: int,
+                 window_s: float = MISS_WINDOW_S) -> list[str]:
+    """The deadline misses as the health row shows them: the fraction over the last `window_s` first (what the
+    loop does now), then the count since start (if any)."""
+    out = []
+    if recent is not None:
+        frac, span = recent
+        out.append(f"deadline misses {frac * 100:.1f} % of the last {min(span, window_s):.0f} s")
+    if misses:
+        out.append(f"{misses} of {cycles} since start")
+    return out
 
 
 def freeze_summary(estop_engaged: bool | None, run_state: str, pause_reason: str,

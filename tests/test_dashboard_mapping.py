@@ -414,12 +414,75 @@ def test_health_unexpected_peers_status_and_sensor_faults(collision) -> None:
     assert list(rows)[-1] == "supervisor/up" and not rows["supervisor/up"].expected
     assert "recorder/recorder" not in rows
     assert rows["ods/ods"].summary.startswith("paused") and "overruns 2" in rows["ods/ods"].summary
-    assert "deadline misses 1 of 1000" in rows["ods/ods"].summary
+    assert "1 of 1000 since start" in rows["ods/ods"].summary
     assert "saturated" in rows["ftsensor/ft_1"].summary and "fault: timeout" in rows["ftsensor/ft_1"].summary
     assert "raw fault (overload)" in rows["ftsensor/ft_1"].summary
     h.set_expected([("ods", "ods")])
     assert next(r.name for r in h.rows(1.0)) == "ods/ods"
     assert "controller/robot_1" not in {r.name for r in h.rows(1.0)}  # never seen, no longer expected
+
+
+def loop_status(t_s: float, cycles: int, misses: int, skipped: int = 0) -> ServiceStatus:
+    """The status of a 500 Hz loop at its own time `t_s` with these counters."""
+    return ServiceStatus(Time.from_s(t_s), "controller", "robot_1", "tracking", loop_hz=500.0, cycles=cycles,
+                         deadline_misses=misses, details={"loop_skipped": skipped})
+
+
+def test_miss_fraction_is_over_the_last_ten_seconds_not_since_start() -> None:
+    """A loop that missed 30 % for its first 60 s and nothing since shows 0 % once 10 s have passed without a miss,
+    while the count since start still says 9,000; the fraction is misses / due cycles (run + skipped) between the
+    newest status and the newest one at least 10 s older (exact integer arithmetic: the expected values are the
+    ratios of the counters fed in)."""
+    w = mp.MissWindow()
+    cycles = misses = 0
+    for k in range(121):  # 2 Hz statuses over 60 s: 1,000 cycles per second, 300 of them missed
+        w.add(loop_status(k * 0.5, cycles, misses))
+        cycles, misses = cycles + 500, misses + 150
+    frac, span = w.fraction()  # type: ignore[misc]
+    assert frac == pytest.approx(0.3) and span == pytest.approx(10.0)
+    for k in range(121, 121 + 19):  # the counters at 69.5 s: the window 59.5-69.5 s still holds 1 s of misses
+        w.add(loop_status(k * 0.5, cycles, misses))
+        cycles += 500
+    frac, span = w.fraction()  # type: ignore[misc]
+    assert span == pytest.approx(10.0) and frac == pytest.approx(300 / 10_000)
+    for k in (140, 141):  # at 70.5 s the window 60.5-70.5 s holds none
+        w.add(loop_status(k * 0.5, cycles, misses))
+        cycles += 500
+    frac, _ = w.fraction()  # type: ignore[misc]
+    assert frac == 0.0
+    summary = mp.miss_summary(w.fraction(), misses, cycles)
+    assert summary == ["deadline misses 0.0 % of the last 10 s", f"{misses} of {cycles} since start"]
+
+
+def test_miss_fraction_counts_skipped_slots_short_history_and_restarts() -> None:
+    """Skipped slots are due cycles that missed; under 10 s of history the whole history is used (and its span
+    said); a restarted service (counters back to 0) starts afresh; one sample or no due cycle gives None."""
+    assert mp.windowed_miss_fraction([]) is None
+    w = mp.MissWindow()
+    w.add(loop_status(0.0, 1000, 10, skipped=0))
+    assert w.fraction() is None
+    w.add(loop_status(2.0, 1900, 210, skipped=100))  # 900 run + 100 skipped due, 200 missed (100 of them skipped)
+    frac, span = w.fraction()  # type: ignore[misc]
+    assert frac == pytest.approx(200 / 1000) and span == pytest.approx(2.0)
+    assert mp.miss_summary((frac, span), 210, 1900)[0] == "deadline misses 20.0 % of the last 2 s"
+    w.add(loop_status(3.0, 500, 0))  # restarted: counters went back
+    assert w.fraction() is None
+    w.add(loop_status(4.0, 500, 0))
+    assert w.fraction() is None  # no due cycle between the two
+    w.add(loop_status(5.0, 1000, 5))
+    frac, span = w.fraction()  # type: ignore[misc]
+    assert frac == pytest.approx(5 / 500) and span == pytest.approx(2.0)
+
+
+def test_health_row_shows_the_recent_fraction(collision) -> None:
+    """The controller's health row carries the windowed fraction from its successive statuses."""
+    sc, _ = collision
+    h = mp.HealthTracker(mp.expected_services(sc, with_recorder=False))
+    h.on_alive("controller", "robot_1", True, 0.0)
+    h.on_status(loop_status(100.0, 50_000, 1_000), 0.0)
+    h.on_status(loop_status(110.0, 55_000, 1_050), 10.0)
+    row = next(r for r in h.rows(10.0) if r.name == "controller/robot_1")
+    assert "deadline misses 1.0 % of the last 10 s" in row.summary and "1050 of 55000 since start" in row.summary
 
 
 def test_health_html_marks_every_row() -> None:
