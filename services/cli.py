@@ -13,6 +13,7 @@ import sys
 COMMANDS: dict[str, tuple[str, str, str]] = {
     "up": ("services.up", "main", "start every service of a scenario on this machine (the demo)"),
     "simulate": ("services.sim", "main", "run a scenario in one process on a simulated clock, write mcap"),
+    "host": ("services.host", "main", "several nodes of a scenario (all, or a machine's set) in one process"),
     "ods": ("services.ods.service", "main", "the Orbital Dynamics Simulator service"),
     "controller": ("services.controller.service", "main", "the VFDM Cartesian controller for one robot"),
     "ftsensor": ("services.ftsensor.service", "main", "the F/T sensor service for one sensor"),

@@ -46,7 +46,7 @@ GRACE_S = 5.0
 
 #: SCHED_FIFO priority of each 500 Hz service relative to `--rt-priority`: against the data flow, so the hop that
 #: finishes a period's chain (the controller, whose set-point has a deadline) is never waiting for an earlier one.
-RT_PRIORITY_OFFSET = {"controller": 0, "ods": -1, "ftsensor": -2}
+RT_PRIORITY_OFFSET = {"controller": 0, "ods": -1, "ftsensor": -2, "host": 0}
 
 
 #: `--rt-priority auto`: the priority used where SCHED_FIFO is permitted (the systemd units' value).
@@ -141,6 +141,12 @@ class Child:
     exit_code: int | None = None
     reported: bool = False
     lines: list[str] = field(default_factory=list)
+    #: (service, id) of every liveliness token this process declares (one node each; `orbitemu host` several)
+    provides: list[tuple[str, str]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if not self.provides:
+            self.provides = [(self.service, self.ident)]
 
 
 def _pump(child: Child, stream: IO[str], sink: IO[str] | None, echo: bool) -> None:
@@ -192,7 +198,7 @@ class Supervisor:
         if self.args.rt_priority and command in RT_PRIORITY_OFFSET:
             prio = max(1, self.args.rt_priority + RT_PRIORITY_OFFSET[command])
             base += ["--rt-priority", str(prio)]
-        if self.args.time_driven and command in ("ods", "controller"):
+        if self.args.time_driven and command in ("ods", "controller", "host"):
             base += ["--time-driven"]
         return base + list(extra)
 
@@ -200,7 +206,12 @@ class Supervisor:
         """The processes of this scenario (the run plan's blocks; the overrides passed on to each)."""
         kids = []
         emulated = [s for s, kind in self.run_plan.overrides.sensor_backend.items() if kind == "can_emulator"]
-        for service, ident in self.run_plan.children():
+        if getattr(self.args, "one_process", False):  # every node in one `orbitemu host` process
+            extra = (["--can-emulator"] if emulated else []) + (
+                ["--require-recorder"] if self.run_plan.ods.require_recorder else [])
+            kids.append(Child("host", "host", "host", self._argv("host", *extra),
+                              provides=list(self.run_plan.children())))
+        for service, ident in ([] if kids else self.run_plan.children()):
             if service == "ods":
                 extra = [a for s in emulated for a in ("--sensor-backend", f"{s}=can_emulator")]
                 if self.run_plan.ods.require_recorder:
@@ -249,7 +260,7 @@ class Supervisor:
 
     def wait_alive(self, timeout_s: float) -> bool:
         """Wait until every non-dashboard child shows its liveliness token (or one of them dies)."""
-        want = {(c.service, c.ident) for c in self.children}
+        want = {p for c in self.children for p in c.provides}
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline and not self.stop.is_set():
             missing = want - self.bus.alive_peers()
@@ -275,7 +286,7 @@ class Supervisor:
         """Report, and pause the scenario safely."""
         tail = "".join(c.lines[-5:]).strip()
         log.error("service exited", extra={"child": c.name, "code": c.exit_code, "last_output": tail[-600:]})
-        if c.service != "ods":
+        if ("ods", "ods") not in c.provides:
             reply = self.ods("pause", reason=f"supervisor: {c.name} exited with code {c.exit_code}", timeout_s=1.0)
             if reply is not None and reply.ok and reply.state == "paused":
                 log.warning("scenario paused", extra={"state": reply.state, "reason": reply.pause_reason})
@@ -359,7 +370,7 @@ class Supervisor:
 
     def shutdown(self) -> None:
         """Stop the scenario, then the children (SIGTERM, then SIGKILL after the grace period)."""
-        if any(c.service == "ods" and c.exit_code is None for c in self.children):
+        if any(("ods", "ods") in c.provides and c.exit_code is None for c in self.children):
             self.ods("stop", timeout_s=1.0)
         for c in self.children:
             if c.proc is not None and c.proc.poll() is None:
@@ -407,6 +418,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--can-emulator", action="store_true",
                    help="every `can` sensor of the scenario talks CAN to an in-process ATI device emulator that feels "
                         "the simulated physics (the ODS is told, so scripted pushes are applied once)")
+    p.add_argument("--one-process", action="store_true",
+                   help="run the ODS, the controllers and the sensors in ONE process (`orbitemu host`: one Zenoh "
+                        "session, one real-time loop, each node on its phase, as `simulate` wires them) instead of "
+                        "one process each; the dashboard and the recorder stay separate. Cheaper on a small machine, "
+                        "but without process isolation: one node's crash stops them all")
     args = p.parse_args(argv)
     setup_logging("supervisor", "up", "info")
     args.rt_priority = resolve_rt_priority(args.rt_priority)

@@ -40,7 +40,7 @@ def backend_factory(plan: ControllerPlan) -> BackendFactory:
     raise ValueError(f"unknown robot backend {plan.backend!r} (allowed: sim, ur_rtde)")
 
 
-def _make(bus: ZenohBus, cfg: ServiceConfig, args: argparse.Namespace) -> ControllerNode:
+def make_node(bus: ZenohBus, cfg: ServiceConfig, args: argparse.Namespace) -> ControllerNode:
     if not cfg.scenario:
         raise ValueError("no scenario: pass --scenario NAME|PATH or set `scenario` in the config file")
     if not cfg.id:
@@ -55,7 +55,7 @@ def _make(bus: ZenohBus, cfg: ServiceConfig, args: argparse.Namespace) -> Contro
     return node
 
 
-def _extra(p: argparse.ArgumentParser) -> None:
+def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", default="", choices=["", "sim", "ur_rtde"],
                    help="robot backend (default: the scenario's)")
 
@@ -65,5 +65,5 @@ def main(argv: list[str] | None = None) -> int:
     return run_node_service(
         "orbitemu controller", "VFDM Cartesian controller (paper §3) for one UR10e: tracks its satellite's ODS "
         "state at 500 Hz, holds on stale targets, workspace/joint limits and e-stop.",
-        "controller", _make, argv, needs_id=True, extra_args=_extra,
+        "controller", make_node, argv, needs_id=True, extra_args=add_args,
     )

@@ -69,7 +69,7 @@ def overrides_from_args(sensor_id: str, backend: str, can_emulator: bool) -> Ove
     return Overrides(sensor_backend={sensor_id: kind} if kind else {})
 
 
-def _make(bus: ZenohBus, cfg: ServiceConfig, args: argparse.Namespace) -> FtSensorNode:
+def make_node(bus: ZenohBus, cfg: ServiceConfig, args: argparse.Namespace) -> FtSensorNode:
     if not cfg.scenario:
         raise ValueError("no scenario: pass --scenario NAME|PATH or set `scenario` in the config file")
     if not cfg.id:
@@ -103,7 +103,7 @@ def ur_factory(plan: SensorPlan) -> Callable[[SimBackend], UrFtBackend]:
     return factory
 
 
-def _extra(p: argparse.ArgumentParser) -> None:
+def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", default="", choices=["", "sim", "can", "ur"],
                    help="sensor backend (default: scenario's; ur = the robot's built-in sensor over RTDE)")
     p.add_argument("--can-emulator", action="store_true",
@@ -118,5 +118,5 @@ def main(argv: list[str] | None = None) -> int:
     return run_node_service(
         "orbitemu ftsensor", "F/T sensor service: raw wrench (sim or ATI Net CAN over python-can) → tare, gravity "
         "compensation, filter, adjoint to the mockup COM in R → emu/sat/{sat}/wrench (faulty on any fault).",
-        "ftsensor", _make, argv, needs_id=True, extra_args=_extra,
+        "ftsensor", make_node, argv, needs_id=True, extra_args=add_args,
     )

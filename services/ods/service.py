@@ -21,7 +21,7 @@ def sensor_backend_arg(text: str) -> tuple[str, str]:
     return ident, kind
 
 
-def _make(bus: ZenohBus, cfg: ServiceConfig, args: argparse.Namespace) -> OdsNode:
+def make_node(bus: ZenohBus, cfg: ServiceConfig, args: argparse.Namespace) -> OdsNode:
     if not cfg.scenario:
         raise ValueError("no scenario: pass --scenario NAME|PATH or set `scenario` in the config file")
     # the sensors' backends decide who applies the scripted pushes: the ODS must run the sensors' plan
@@ -37,7 +37,7 @@ def _make(bus: ZenohBus, cfg: ServiceConfig, args: argparse.Namespace) -> OdsNod
     return node
 
 
-def _extra(p: argparse.ArgumentParser) -> None:
+def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--start", action="store_true", help="start the scenario as soon as every peer it needs is alive")
     p.add_argument("--sensor-backend", action="append", type=sensor_backend_arg, metavar="ID=KIND",
                    help="a sensor runs another backend than the scenario's (as its `ftsensor --backend`, "
@@ -52,5 +52,5 @@ def main(argv: list[str] | None = None) -> int:
     return run_node_service(
         "orbitemu ods", "Orbital Dynamics Simulator: CW translation + gravity-gradient attitude for N satellites, "
         "driven by measured contact wrenches; owns the scenario clock (emu/ods/control).",
-        "ods", _make, argv, needs_id=False, extra_args=_extra,
+        "ods", make_node, argv, needs_id=False, extra_args=add_args,
     )

@@ -144,12 +144,14 @@ class ZenohPublisher:
     message under CPU load (docs/stack_facts.md). Commands whose loss matters (the e-stop) use BLOCK.
     """
 
-    def __init__(self, session: zenoh.Session, key: str, priority: zenoh.Priority, block: bool = False) -> None:
+    def __init__(self, session: zenoh.Session, key: str, priority: zenoh.Priority, block: bool = False,
+                 destination: zenoh.Locality | None = None) -> None:
         self._pub = session.declare_publisher(
             key,
             encoding=zenoh.Encoding.APPLICATION_JSON,
             congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
             priority=priority,
+            allowed_destination=destination,
         )
 
         # Zenoh tells a publisher whether any subscriber matches its key: nothing is encoded for nobody.
@@ -194,6 +196,8 @@ class ZenohBus:
     ) -> None:
         self.clock = clock or WallClock()
         self.keys = keys
+        #: Where the node subscriptions take samples from (None: anywhere; `HostBus`: other processes only).
+        self.sample_origin: zenoh.Locality | None = None
         self.session = zenoh.open(make_config(opts))
         self._decl: list[object] = []
         self._queryables: list[tuple[object, type, Callable, Callable | None]] = []
@@ -269,7 +273,7 @@ class ZenohBus:
             except Exception as err:  # the transport's thread must never see an input's failure
                 rejections.note(key, describe(err))
 
-        self._decl.append(self.session.declare_subscriber(key, on_sample))
+        self._decl.append(self.session.declare_subscriber(key, on_sample, allowed_origin=self.sample_origin))
 
     def latest(self, key: str, typ: type[T]) -> Latest[T]:
         """Latest-value subscription (the callback only decodes and stores)."""
