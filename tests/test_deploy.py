@@ -20,7 +20,17 @@ import zenoh
 
 from services.deploy import certs
 from services.deploy.acl import lab_acl
-from services.deploy.install import DEPLOY, MACHINES, UNIT_DIR, Report, check, install, prefixed, verify_units
+from services.deploy.install import (
+    DEPLOY,
+    MACHINES,
+    ONE_PROCESS,
+    UNIT_DIR,
+    Report,
+    check,
+    install,
+    prefixed,
+    verify_units,
+)
 from services.deploy.units import environment, exec_start, parse_unit, working_directory
 from services.interfaces.lab import load_lab
 from services.interfaces.tomlconfig import ConfigError, load
@@ -199,9 +209,12 @@ def test_acl_grants_exactly_the_issue_rules() -> None:
 
     assert who("put", "emu/sat/sat1/state") == {"ods"}
     assert who("declare_queryable", "emu/ods/control") == {"ods"}
-    assert who("put", "emu/robot/robot_2/target") == {"controller-robot_2"}
-    assert who("put", "emu/robot/robot_1/state") == {"controller-robot_1"}
-    assert who("put", "emu/ft/ft_1/raw") == who("put", "emu/sat/sat1/wrench") == {"ftsensor-ft_1"}
+    # (control-host: the control computer's four nodes in one process, one session = one identity)
+    assert who("put", "emu/robot/robot_2/target") == {"controller-robot_2", "control-host"}
+    assert who("put", "emu/robot/robot_1/state") == {"controller-robot_1", "control-host"}
+    assert who("put", "emu/ft/ft_1/raw") == who("put", "emu/sat/sat1/wrench") == {"ftsensor-ft_1", "control-host"}
+    hosted = {g for name, gs in grants.items() if name.startswith(("controller-", "ftsensor-")) for g in gs}
+    assert grants["control-host"] == hosted  # exactly the union of the four: no sat state, no e-stop, no control
     assert who("put", "emu/estop") == {"operators"}
     assert who("query", "emu/ods/control") == who("query", "emu/robot/*/gains") == {"operators"}
     assert who("declare_subscriber", "emu/**") == {"anyone"}
@@ -253,6 +266,54 @@ def test_units_are_hardened_notify_services(prefix: Path) -> None:
             assert argv[1] == unit.name.split("-", 1)[1].split("@")[0].split(".")[0], inst
             if "controller" in inst or "ods" in inst or "ftsensor" in inst:
                 assert svc["CPUSchedulingPolicy"] == "fifo" and svc["LimitMEMLOCK"] == "infinity", inst
+
+
+@pytest.fixture(scope="module")
+def one_process_prefix(tmp_path_factory: pytest.TempPathFactory, cert_dir: Path) -> Path:
+    """The control computer installed with `--one-process`."""
+    p = tmp_path_factory.mktemp("one_process")
+    report = Report()
+    install("control", p, SIM, CTL, cert_dir, str(ROOT / ".venv/bin/python"), ROOT, "default", report, warm=False,
+            one_process=True)
+    assert not report.failed
+    return p
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason=NO_SYSTEMD)
+def test_one_process_unit_verifies_and_hosts_the_control_computers_nodes(one_process_prefix: Path) -> None:
+    """`install --machine control --one-process`: one hardened notify unit, clean under systemd-analyze verify,
+    whose command line runs `orbitemu host` on exactly the control computer's nodes (both controllers, both
+    sensors of the shipped scenario, no ODS) with the `control-host` identity over mutual TLS; `check` passes."""
+    from services.host import Selection, parser
+    from services.plan import load_plan
+
+    m = ONE_PROCESS["control"]
+    unit = one_process_prefix / UNIT_DIR / "orbitemu-control-host.service"
+    assert [p.name for p in (one_process_prefix / UNIT_DIR).iterdir()] == list(m.units)
+    clean, out = verify_units([unit])
+    assert clean, out
+    u = parse_unit(unit)
+    svc = {k.split(".", 1)[1]: v[-1] for k, v in u.items() if k.startswith("Service.")}
+    assert svc["Type"] == "notify" and float(svc["WatchdogSec"]) > 0 and svc["Restart"] == "on-failure"
+    assert svc["User"] == "orbitemu" and svc["NoNewPrivileges"] == "yes" and svc["CapabilityBoundingSet"] == ""
+    assert svc["CPUSchedulingPolicy"] == "fifo" and svc["LimitMEMLOCK"] == "infinity"
+    assert "AF_CAN" in svc["RestrictAddressFamilies"]  # the sensors' SocketCAN
+    argv = exec_start(unit)
+    assert argv[0] == str(one_process_prefix / "opt/orbitemu/bin/orbitemu") and argv[1] == "host"
+    args = parser().parse_args(argv[2:])
+    cfg = load(Path(args.config), ServiceConfig)
+    plan = load_plan(cfg.scenario, cfg.lab)
+    assert Selection(tuple(args.only)).pick(plan.children()) == [
+        ("ftsensor", "ft_1"), ("ftsensor", "ft_2"), ("controller", "robot_1"), ("controller", "robot_2")]
+    eps = config_endpoints(make_config(zenoh_options(args, cfg)))
+    assert eps["mtls"] and eps["access_control"] and eps["identity"].endswith("tls/control-host.crt"), eps
+    assert eps["listen"] == [f"tls/{CTL}:7447"] and eps["connect"] == [f"tls/{SIM}:7447"], eps
+    report = Report()
+    check("control", one_process_prefix, report, reach=False, one_process=True)
+    assert not [t for lv, t in report.lines if lv == "FAIL" and "not an address of this machine" not in t], report
+    with pytest.raises(ValueError, match="no nodes to combine"):
+        install("simulator", one_process_prefix, SIM, CTL, None, "python", ROOT, "default", Report(), warm=False,
+                one_process=True)
 
 
 def exec_start_prefixed(shipped: Path, prefix: Path, instance: str) -> list[str]:

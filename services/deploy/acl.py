@@ -7,7 +7,9 @@ Enforced by Zenoh itself in every receiving session (ingress), so every process 
   commands;
 - only operator identities (`dashboard`, `operator` = `orbitemu ctl`) put the e-stop and send gains, scenario
   control and sensor command queries;
-- everyone may subscribe (and watch liveliness); each identity announces only its own liveliness and status.
+- everyone may subscribe (and watch liveliness); each identity announces only its own liveliness and status;
+- `control-host` (the control computer's one-process unit, `orbitemu host --only controller --only ftsensor`:
+  one session, so one identity) holds exactly the union of every `controller-R`'s and `ftsensor-S`'s grants.
 Egress is allowed to every subject: a process trusts itself, its peers filter what they receive.
 The shipped `deploy/zenoh/*.json5` hold this block verbatim; a test checks they equal `lab_acl(...)`.
 """
@@ -16,6 +18,8 @@ from __future__ import annotations
 
 from services.deploy.certs import OPERATORS
 
+#: The identity of the control computer's one-process unit (`orbitemu-control-host.service`).
+CONTROL_HOST = "control-host"
 ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
                 "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"]
 
@@ -58,6 +62,10 @@ def lab_acl(robot_sat_sensor: list[tuple[str, str, str]], prefix: str = "emu") -
     for _, sat, sensor in robot_sat_sensor:
         grant(f"ftsensor-{sensor}", "ftsensor", sensor, [f"{p}/ft/{sensor}/raw", f"{p}/sat/{sat}/wrench"],
               [f"{p}/ft/{sensor}/command"])
+    # the control computer's nodes in one process (one session = one identity): the union of their grants
+    hosted = [r["id"] for r in rules if str(r["id"]).startswith(("controller-", "ftsensor-"))]
+    subjects.append({"id": CONTROL_HOST, "cert_common_names": [CONTROL_HOST]})
+    policies.append({"id": CONTROL_HOST, "rules": hosted, "subjects": [CONTROL_HOST]})
     operate = [
         _rule("operate-put", ["put"], [f"{p}/estop", f"{p}/status/dashboard/dashboard"]),
         _rule("operate-query", ["query"], [f"{p}/ods/control", f"{p}/robot/*/gains", f"{p}/ft/*/command"]),

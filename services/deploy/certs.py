@@ -33,7 +33,8 @@ class Identity:
 
 def lab_identities(robots: list[str], sensors: list[str], simulator: str, control: str) -> list[Identity]:
     """Every identity of a two-computer lab: the simulator computer's ods/recorder/dashboard, the control
-    computer's controllers and sensors, and the operator (`orbitemu ctl`, valid on either machine)."""
+    computer's controllers and sensors (and `control-host`, all of them in one process), and the operator
+    (`orbitemu ctl`, valid on either machine)."""
     for a in (simulator, control):
         ipaddress.ip_address(a)  # ValueError names the bad address
     sim = (simulator, "127.0.0.1")
@@ -41,6 +42,7 @@ def lab_identities(robots: list[str], sensors: list[str], simulator: str, contro
     out = [Identity("ods", sim), Identity("recorder", sim), Identity("dashboard", sim)]
     out += [Identity(f"controller-{check_id(r, 'robot id')}", ctl) for r in robots]
     out += [Identity(f"ftsensor-{check_id(s, 'sensor id')}", ctl) for s in sensors]
+    out.append(Identity("control-host", ctl))  # the control computer's nodes in one process (--one-process)
     out.append(Identity("operator", (simulator, control, "127.0.0.1")))
     return out
 

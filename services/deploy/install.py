@@ -66,6 +66,31 @@ MACHINES: dict[str, Machine] = {
 }
 
 
+#: `install --one-process`: a machine's nodes in one `orbitemu host` process, one unit (only the control computer
+#: has several: the simulator computer's ODS is its one node, the recorder and dashboard stay their own).
+ONE_PROCESS: dict[str, Machine] = {
+    "control": Machine(
+        units=("orbitemu-control-host.service",),
+        configs=("control_host",),
+        zenoh="control-pc.json5",
+        identities=("control-host", "operator"),
+        instances=("orbitemu-control-host.service",),
+    ),
+}
+
+
+def machine_spec(machine: str, one_process: bool = False) -> Machine:
+    """What `machine` runs, per service or (`one_process`) in one process; ValueError for a machine without a
+    one-process variant."""
+    if not one_process:
+        return MACHINES[machine]
+    if machine not in ONE_PROCESS:
+        raise ValueError(f"--one-process: the {machine} computer has no nodes to combine (its ODS is one node; the "
+                         f"recorder and the dashboard stay processes of their own); it exists for: "
+                         f"{', '.join(ONE_PROCESS)}")
+    return ONE_PROCESS[machine]
+
+
 def prefixed(prefix: Path, text: str) -> str:
     """`text` with the shipped absolute paths moved under `prefix` (unchanged for /)."""
     root = str(prefix.resolve()).rstrip("/")
@@ -131,9 +156,15 @@ def launcher_text(python: str, source: Path) -> str:
 
 
 def install(machine: str, prefix: Path, simulator: str, control: str, certs_dir: Path | None,
-            python: str, source: Path, lab: str, report: Report, warm: bool = True) -> None:
-    """Install `machine`'s part of the deployment under `prefix` (idempotent)."""
-    m = MACHINES[machine]
+            python: str, source: Path, lab: str, report: Report, warm: bool = True, one_process: bool = False) -> None:
+    """Install `machine`'s part of the deployment under `prefix` (idempotent); `one_process`: its nodes in one
+    `orbitemu host` unit instead of a unit each."""
+    m = machine_spec(machine, one_process)
+    if one_process:
+        stale = [u for u in MACHINES[machine].units if (prefix / UNIT_DIR / u).exists()]
+        if stale:
+            report.add("warn", f"per-service units installed too ({', '.join(stale)}): run either "
+                               f"orbitemu-{machine}.target or {m.instances[0]}, never both")
     etc = prefix / "etc/orbitemu"
     for d in (etc / "zenoh", etc / "tls", prefix / UNIT_DIR, prefix / "opt/orbitemu/bin",
               prefix / "var/lib/orbitemu/runs", prefix / "var/cache/orbitemu"):
@@ -250,8 +281,8 @@ def _split_endpoint(ep: str) -> tuple[str, str, int] | None:
     return (m.group(1), m.group(2), int(m.group(3))) if m else None
 
 
-def check(machine: str, prefix: Path, report: Report, reach: bool = True) -> None:
-    """What is wrong with `machine`'s installation under `prefix`."""
+def check(machine: str, prefix: Path, report: Report, reach: bool = True, one_process: bool = False) -> None:
+    """What is wrong with `machine`'s installation under `prefix` (`one_process`: the one-process variant's)."""
     import json
 
     from services.interfaces.tomlconfig import ConfigError, load
@@ -259,7 +290,7 @@ def check(machine: str, prefix: Path, report: Report, reach: bool = True) -> Non
     from services.runtime.service import ServiceConfig
     from services.runtime.zenoh_bus import ZenohOptions, config_endpoints, make_config
 
-    m = MACHINES[machine]
+    m = machine_spec(machine, one_process)
     units = [prefix / UNIT_DIR / u for u in m.units]
     missing = [u for u in units if not u.exists()]
     for u in missing:
@@ -360,6 +391,9 @@ def main(argv: list[str] | None = None) -> int:
         if q is not c:
             q.add_argument("--machine", required=True, choices=sorted(MACHINES))
             q.add_argument("--prefix", type=Path, default=Path("/"), help="install root (default /)")
+            q.add_argument("--one-process", action="store_true",
+                           help="the machine's nodes in one process and one unit (control: "
+                                "orbitemu-control-host.service instead of orbitemu-control.target)")
     inst = sub.choices["install"]
     inst.add_argument("--certs", type=Path, default=None, help="directory made by `orbitemu deploy certs`")
     inst.add_argument("--python", default=sys.executable, help="interpreter of the orbitemu venv (default: this)")
@@ -391,9 +425,9 @@ def main(argv: list[str] | None = None) -> int:
             report.add("ok", f"{args.out}/ca.key is the lab CA's key: keep it off the lab computers")
         elif args.what == "install":
             install(args.machine, args.prefix, args.simulator_address, args.control_address, args.certs,
-                    args.python, ROOT, args.lab, report, warm=not args.no_warm)
+                    args.python, ROOT, args.lab, report, warm=not args.no_warm, one_process=args.one_process)
         else:
-            check(args.machine, args.prefix, report, reach=not args.no_reach)
+            check(args.machine, args.prefix, report, reach=not args.no_reach, one_process=args.one_process)
     except (OSError, RuntimeError, ValueError) as err:
         print(f"orbitemu deploy {args.what}: {err}", file=sys.stderr)
         return 2
