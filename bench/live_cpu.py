@@ -13,7 +13,8 @@ into it, then a `--seconds` window in steady state measured from outside:
 and beside them each node's tick in `orbitemu simulate` (the same nodes timed in-process on the simulated clock).
 
 Usage: .venv/bin/python bench/live_cpu.py [--seconds 60] [--warmup 6] [--rounds 1] [--browser]
-       [--zenoh-runtime '(rx: (handover: app), ...)'] [--modes per-process,one-process]
+       [--env ZENOH_RUNTIME='(rx: (handover: app), ...)'] [--env ORBITEMU_SUBSCRIPTIONS=drained]
+       [--variant-seconds 30] [--modes per-process,one-process]
 """
 
 from __future__ import annotations
@@ -89,7 +90,7 @@ class Window:
     load: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
-def measure(mode: str, zenoh_runtime: str, seconds: float, warmup: float, browser: bool) -> Window:
+def measure(mode: str, extra_env: dict[str, str], seconds: float, warmup: float, browser: bool) -> Window:
     """Run one configuration and measure its steady-state window."""
     port = free_port()
     argv = [sys.executable, "-m", "services.cli", "up", "collision", "--no-start", "--quiet", "--zenoh-port",
@@ -97,10 +98,8 @@ def measure(mode: str, zenoh_runtime: str, seconds: float, warmup: float, browse
     argv += ["--dashboard-port", str(free_port())] if browser else ["--headless"]
     if mode == "one-process":
         argv.append("--one-process")
-    env = dict(os.environ)
-    if zenoh_runtime:
-        env["ZENOH_RUNTIME"] = zenoh_runtime
-    label = f"{mode}{' + browser' if browser else ''}{' ZENOH_RUNTIME=' + zenoh_runtime if zenoh_runtime else ''}"
+    env = {**os.environ, **extra_env}
+    label = mode + (" + dashboard + chromium" if browser else "") + "".join(f" {k}={v}" for k, v in extra_env.items())
     up = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                           start_new_session=True, env=env)
     lines: list[str] = []
@@ -258,17 +257,31 @@ def main() -> int:
     ap.add_argument("--warmup", type=float, default=6.0, help="scenario seconds before the window (contact ≈ 3 s)")
     ap.add_argument("--rounds", type=int, default=1)
     ap.add_argument("--modes", default="per-process,one-process")
-    ap.add_argument("--browser", action="store_true", help="with the dashboard and a headless chromium on it")
-    ap.add_argument("--zenoh-runtime", action="append", default=[], metavar="RON",
-                    help="also run every mode with this ZENOH_RUNTIME (repeatable; '' = Zenoh's default)")
+    ap.add_argument("--browser", action="store_true",
+                    help="also run every mode with the dashboard and a headless chromium rendering it")
+    ap.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
+                    help="also run every mode with this environment variable, e.g. ZENOH_RUNTIME='(...)' or "
+                         "ORBITEMU_SUBSCRIPTIONS=drained (repeatable: one variant each)")
+    ap.add_argument("--variant-seconds", type=float, default=0.0,
+                    help="window of the --env variants [s] (default: --seconds)")
     args = ap.parse_args()
     sims = simulate_ticks()
     print("orbitemu simulate collision, µs per tick: " + ", ".join(f"{k} {v:.0f}" for k, v in sims.items()))
-    runtimes = [""] + [r for r in args.zenoh_runtime if r]
-    configs = [(m, r) for r in runtimes for m in args.modes.split(",")]
+    modes = args.modes.split(",")
+    configs: list[tuple[str, dict[str, str], bool, float]] = [(m, {}, False, args.seconds) for m in modes]
+    if args.browser:
+        configs += [(m, {}, True, args.seconds) for m in modes]
+    for item in args.env:
+        key, sep, value = item.partition("=")
+        if not sep:
+            ap.error(f"--env {item!r}: expected KEY=VALUE")
+        configs += [(m, {key: value}, False, args.variant_seconds or args.seconds) for m in modes]
     for k in range(args.rounds):
-        for mode, rt in (configs if k % 2 == 0 else configs[::-1]):
-            report(measure(mode, rt, args.seconds, args.warmup, args.browser))
+        for mode, env, browser, seconds in (configs if k % 2 == 0 else configs[::-1]):
+            try:
+                report(measure(mode, env, seconds, args.warmup, browser))
+            except Exception as err:  # one configuration failing (e.g. a Zenoh runtime too small) is a result
+                print(f"\n== {mode} {env} {'+ browser' if browser else ''}: FAILED: {err}")
     print(f"\n{os.cpu_count()} cores; a shared machine: compare the configurations of one run, not across runs")
     return 0
 

@@ -39,6 +39,7 @@ from services.runtime.service import (
     ServiceConfig,
     StatusPublisher,
     add_zenoh_args,
+    drained_subscriptions,
     install_stop_signals,
     lock_memory,
     set_realtime,
@@ -155,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     init_zenoh_log()
     opts = zenoh_options(args, cfg)
     try:
-        bus = HostBus(opts, keys)
+        bus = HostBus(opts, keys, drained=drained_subscriptions())
     except Exception as err:  # zenoh raises its own error type
         log.error("cannot open the Zenoh session", extra={"error": str(err)})
         return 3
@@ -186,13 +187,14 @@ def main(argv: list[str] | None = None) -> int:
             statuses.append(status)
             sources = [] if args.time_driven else list(node.wake_sources())
             for holder in sources:
-                holder.notify = loop.wake
+                bus.wake_on(holder, loop.wake)
             if sources:
                 entry.ready = node.ready
             entry.tick = _ticker(bus, node, status)
         last_poll = [0]
 
         def before_tick(mono_ns: int) -> None:
+            bus.drain()
             if mono_ns - last_poll[0] >= 500_000:  # queries of every node, at most every 0.5 ms
                 last_poll[0] = mono_ns
                 bus.poll_queries()

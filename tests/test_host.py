@@ -112,3 +112,40 @@ def test_phased_loop_ticks_in_phase_order_and_early_when_ready() -> None:
         by_period.setdefault(k, []).append(name)
     full = [names for names in by_period.values() if len(names) == 3]
     assert full and all(names == ["sensor", "ods", "controller"] for names in full)
+
+
+@pytest.mark.live
+def test_drained_subscriptions_wait_in_zenoh_until_the_loop_drains_them() -> None:
+    """`drained=True`: a sample waits in Zenoh's ring until `drain` (no Python thread took it); a latest-value
+    subscription keeps only the newest, an inbox up to its depth; a wake source (`wake_on`) is delivered at once by
+    a callback again and sets the loop's event."""
+    port = free_port()
+    keys = Keys("t2drain")
+    bus = HostBus(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), keys, drained=True)
+    other = open_client_session(ZenohOptions(listen=("tcp/127.0.0.1:0",), connect=(f"tcp/127.0.0.1:{port}",)))
+    try:
+        latest = bus.latest(keys.estop, EStop)
+        inbox = bus.inbox(keys.status("x", "y"), EStop, maxlen=2)
+        woken = bus.latest(keys.ods_control, EStop)
+        wake = threading.Event()
+        bus.wake_on(woken, wake)
+        pubs = {k: other.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK)
+                for k in (keys.estop, keys.status("x", "y"), keys.ods_control)}
+        wait_until(lambda: all(p.matching_status.matching for p in pubs.values()), 10, "matching")  # type: ignore
+        msgs = [EStop(timestamp=Time.from_ns(time.time_ns() + i), engaged=bool(i % 2), source=f"m{i}")
+                for i in range(3)]
+        for m in msgs:
+            pubs[keys.estop].put(codec.encode(m))
+            pubs[keys.status("x", "y")].put(codec.encode(m))
+        pubs[keys.ods_control].put(codec.encode(msgs[0]))
+        wait_until(wake.is_set, 10, "the wake source's callback")
+        assert woken.count == 1
+        time.sleep(0.3)  # everything has arrived by now, and waits
+        assert latest.get() is None and inbox.get() is None
+        assert bus.drain() == 1 + 2  # the ring of the latest value holds one, the inbox's two
+        assert latest.get().msg == msgs[2]  # type: ignore[union-attr]
+        assert [r.msg for r in inbox.drain()] == msgs[1:]
+        assert bus.drain() == 0
+    finally:
+        other.close()
+        bus.close()

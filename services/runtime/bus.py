@@ -199,6 +199,7 @@ class Inbox(Generic[T]):
 
     def __init__(self, typ: type[T], maxlen: int = 256) -> None:
         self.typ = typ
+        self.maxlen = maxlen
         self._q: deque[Received[T]] = deque(maxlen=maxlen)
         self._lock = threading.Lock()
         self.dropped = 0

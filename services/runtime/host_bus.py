@@ -62,8 +62,8 @@ class HostBus(ZenohBus):
     """A `ZenohBus` whose nodes talk to each other in-process (see the module doc). Not announced as a service of
     its own: each node declares its token with `announce_node` once it is built."""
 
-    def __init__(self, opts: ZenohOptions, keys: Keys, clock: Clock | None = None) -> None:
-        super().__init__(opts, keys, "host", "host", clock=clock, announce=False)
+    def __init__(self, opts: ZenohOptions, keys: Keys, clock: Clock | None = None, drained: bool = False) -> None:
+        super().__init__(opts, keys, "host", "host", clock=clock, announce=False, drained=drained)
         self.sample_origin = zenoh.Locality.REMOTE
         self._local: list[tuple[str, Latest | Inbox]] = []
         self._local_lock = threading.Lock()

@@ -294,6 +294,15 @@ def install_stop_signals(stop: threading.Event) -> None:
     signal.signal(signal.SIGTERM, handler)
 
 
+def drained_subscriptions() -> bool:
+    """`ORBITEMU_SUBSCRIPTIONS=drained`: the node's subscriptions feed Zenoh channels drained by the loop thread
+    (`ZenohBus.drain`) instead of a Python callback thread each (measured in docs/benchmarks.md)."""
+    value = os.environ.get("ORBITEMU_SUBSCRIPTIONS", "callbacks").strip().lower()
+    if value not in ("callbacks", "drained"):
+        raise ValueError(f"ORBITEMU_SUBSCRIPTIONS={value!r}: allowed callbacks, drained")
+    return value == "drained"
+
+
 def run_node_service(
     prog: str,
     description: str,
@@ -325,7 +334,7 @@ def run_node_service(
     init_zenoh_log()
     opts = zenoh_options(args, cfg)
     try:
-        bus = ZenohBus(opts, keys, service, ident, announce=False)
+        bus = ZenohBus(opts, keys, service, ident, announce=False, drained=drained_subscriptions())
     except Exception as err:  # zenoh raises its own error type
         log.error("cannot open the Zenoh session", extra={"error": str(err)})
         return 3
@@ -356,13 +365,14 @@ def run_node_service(
         if sources:
             wake = threading.Event()
             for holder in sources:
-                holder.notify = wake
+                bus.wake_on(holder, wake)
         log.info("started", extra={"rate_hz": node.rate_hz, "key_prefix": keys.prefix,
                                    "scheduling": "event-driven" if wake else "time-driven",
                                    "watchdog_s": notify.watchdog_s, "systemd_notify": notify.enabled})
         notify.ready(f"{service} {ident} ticking at {node.rate_hz:g} Hz")
 
         def tick(mono_ns: int) -> None:
+            bus.drain()
             bus.poll_queries()
             node.tick(bus.clock.now_ns())
             status.maybe_publish()

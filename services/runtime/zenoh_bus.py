@@ -193,9 +193,14 @@ class ZenohBus:
         clock: Clock | None = None,
         watch_liveliness: bool = True,
         announce: bool = True,
+        drained: bool = False,
     ) -> None:
         self.clock = clock or WallClock()
         self.keys = keys
+        #: Subscriptions feed Zenoh's own ring channels, drained by the loop thread (`drain`) at the start of its
+        #: tick, instead of a Python callback thread each; only the loop's wake sources keep a callback (`wake_on`).
+        self.drained = drained
+        self._channels: list[tuple[str, Latest | Inbox, Any]] = []
         #: Where the node subscriptions take samples from (None: anywhere; `HostBus`: other processes only).
         self.sample_origin: zenoh.Locality | None = None
         self.session = zenoh.open(make_config(opts))
@@ -255,25 +260,60 @@ class ZenohBus:
         self._decl.append(pub)
         return pub
 
-    def _subscribe(self, key: str, holder: Latest | Inbox) -> None:
+    def _offer(self, key: str, holder: Latest | Inbox, sample: zenoh.Sample, recv_ns: int) -> None:
+        """Hand one sample to its holder (size-checked first); nothing an input does escapes."""
+        try:
+            payload = sample.payload
+            if len(payload) > codec.MAX_PAYLOAD_BYTES:  # refused before it is even copied out of Zenoh
+                holder.rejected += 1
+                self.rejections.note(str(sample.key_expr),
+                                     f"payload of {len(payload)} bytes exceeds {codec.MAX_PAYLOAD_BYTES}")
+                return
+            holder.offer(str(sample.key_expr), payload.to_bytes(), recv_ns)
+        except Exception as err:  # the transport's thread (or the loop) must never see an input's failure
+            self.rejections.note(key, describe(err))
+
+    def _declare_callback(self, key: str, holder: Latest | Inbox) -> Any:
         clock = self.clock
-        holder.rejections = self.rejections
-        rejections = self.rejections
 
         def on_sample(sample: zenoh.Sample) -> None:
-            recv_ns = clock.now_ns()
-            try:
-                payload = sample.payload
-                if len(payload) > codec.MAX_PAYLOAD_BYTES:  # refused before it is even copied out of Zenoh
-                    holder.rejected += 1
-                    rejections.note(str(sample.key_expr),
-                                    f"payload of {len(payload)} bytes exceeds {codec.MAX_PAYLOAD_BYTES}")
-                    return
-                holder.offer(str(sample.key_expr), payload.to_bytes(), recv_ns)
-            except Exception as err:  # the transport's thread must never see an input's failure
-                rejections.note(key, describe(err))
+            self._offer(key, holder, sample, clock.now_ns())
 
-        self._decl.append(self.session.declare_subscriber(key, on_sample, allowed_origin=self.sample_origin))
+        return self.session.declare_subscriber(key, on_sample, allowed_origin=self.sample_origin)
+
+    def _subscribe(self, key: str, holder: Latest | Inbox) -> None:
+        holder.rejections = self.rejections
+        if self.drained:  # a ring as deep as the holder keeps (1 for a latest value): the oldest go first
+            depth = holder.maxlen if isinstance(holder, Inbox) else 1
+            sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(depth),
+                                                  allowed_origin=self.sample_origin)
+            self._channels.append((key, holder, sub))
+            self._decl.append(sub)
+            return
+        self._decl.append(self._declare_callback(key, holder))
+
+    def drain(self) -> int:
+        """Move every sample waiting in the subscriptions' channels into their holders (loop thread, at the start
+        of a tick; receive time = now). Returns how many."""
+        n = 0
+        now = self.clock.now_ns()
+        for key, holder, sub in self._channels:
+            while (sample := sub.try_recv()) is not None:
+                self._offer(key, holder, sample, now)
+                n += 1
+        return n
+
+    def wake_on(self, holder: Latest | Inbox, event: threading.Event) -> None:
+        """Deliveries to `holder` set `event` (an event-driven loop's wake source): such a subscription must run a
+        callback, so a drained one is declared again with one."""
+        holder.notify = event
+        for i, (key, h, sub) in enumerate(self._channels):
+            if h is holder:
+                self.drain()  # nothing waiting is lost in the switch
+                sub.undeclare()
+                del self._channels[i]
+                self._decl.append(self._declare_callback(key, holder))
+                return
 
     def latest(self, key: str, typ: type[T]) -> Latest[T]:
         """Latest-value subscription (the callback only decodes and stores)."""
