@@ -76,6 +76,31 @@ def threads(pid: int) -> dict[int, tuple[str, int, int]]:
     return out
 
 
+def comm(pid: int) -> str:
+    """A process's name ("" if gone)."""
+    try:
+        return Path(f"/proc/{pid}/comm").read_text().strip()
+    except OSError:
+        return ""
+
+
+def descendants(root: int) -> list[int]:
+    """Every process below `root` (from /proc's parent links)."""
+    parent: dict[int, int] = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                parent[int(d.name)] = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except OSError:
+                continue
+    out, frontier = [], [root]
+    while frontier:
+        kids = [p for p, pp in parent.items() if pp in frontier]
+        out += kids
+        frontier = kids
+    return out
+
+
 @dataclass
 class Window:
     """What one configuration measured."""
@@ -150,9 +175,8 @@ def measure(mode: str, extra_env: dict[str, str], seconds: float, warmup: float,
                 raise RuntimeError(f"start refused: {reply.message}")
             time.sleep(warmup)
             procs = {name: pid for name, pid in pids.items()}
-            if browser:
-                procs.update({f"chromium/{i}": int(p) for i, p in enumerate(subprocess.run(
-                    ["pgrep", "-f", "chromium"], capture_output=True, text=True).stdout.split())})
+            if browser:  # this bench's own chromium (the descendants of this process), nobody else's
+                procs.update({f"chromium/{p}": p for p in descendants(os.getpid()) if "chrom" in comm(p)})
             s0 = {k: v for k, v in status.items()}
             t0 = time.monotonic()
             th0 = {n: threads(p) for n, p in procs.items()}
@@ -238,8 +262,8 @@ def simulate_ticks(seconds: float = 4.0) -> dict[str, float]:
 def report(w: Window) -> None:
     """Print one configuration's numbers."""
     print(f"\n== {w.label}  ({w.seconds:.1f} s window, load average {w.load[0]:.1f} {w.load[1]:.1f} {w.load[2]:.1f})")
-    total = sum(c for n, (c, _, _) in w.processes.items() if not n.startswith("chromium"))
-    print(f"   services' CPU {total:.0f} % of a core (the supervisor, dashboard and browser listed, not summed)")
+    total = sum(c for n, (c, _, _) in w.processes.items() if not n.startswith(("chromium", "dashboard")))
+    print(f"   the 500 Hz services' CPU {total:.0f} % of a core (the dashboard and the browser listed, not summed)")
     for n, (cpu, nt, cs) in sorted(w.processes.items()):
         print(f"   {n:22} {cpu:6.1f} % CPU  {nt:3d} threads  {cs:7.0f} context switches/s")
     print(f"   main thread of robot_1's process: {w.main_us_per_period:.0f} µs CPU per 2 ms period, "
