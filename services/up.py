@@ -88,7 +88,8 @@ def resolve_rt_priority(requested: int) -> int:
     little CPU — the dashboard's browser test took 80–133 s instead of 27–49 s."""
     if requested == 0:
         log.info("normal scheduling: the 500 Hz loops share the CPU with everything else on this machine (on a busy "
-                 "2-core one they miss ~10 % of their deadlines); --rt-priority auto for SCHED_FIFO where permitted")
+                 "2-core one they miss ~10 % of their deadlines); --rt-priority auto for SCHED_FIFO where permitted, "
+                 "--one-process for one process instead of one per node (docs/benchmarks.md)")
     if requested != RT_AUTO:
         return requested
     if rt_permitted(RT_AUTO_PRIORITY):
