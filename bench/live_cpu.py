@@ -110,9 +110,11 @@ class Window:
     processes: dict[str, tuple[float, int, float]] = field(default_factory=dict)  # name → (CPU %, threads, cs/s)
     main_us_per_period: float = 0.0
     main_cs_per_s: float = 0.0
-    loops: dict[str, tuple[float, float, int]] = field(default_factory=dict)  # node → (miss %, mean tick µs, due)
+    #: node → (miss %, mean tick µs, due, ticks run)
+    loops: dict[str, tuple[float, float, int, int]] = field(default_factory=dict)
     latency: dict[str, tuple[float, float, int]] = field(default_factory=dict)  # robot → (median, p99 ms, n)
     load: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    ticks_per_s: float = 0.0
 
 
 def measure(mode: str, extra_env: dict[str, str], seconds: float, warmup: float, browser: bool) -> Window:
@@ -215,7 +217,8 @@ def measure(mode: str, extra_env: dict[str, str], seconds: float, warmup: float,
             due = cyc + sk
             tick = (float(y.details["loop_mean_tick_ms"]) * y.cycles  # type: ignore[arg-type]
                     - float(x.details["loop_mean_tick_ms"]) * x.cycles) / max(cyc, 1) * 1e3  # type: ignore
-            w.loops[node] = (100.0 * (y.deadline_misses - x.deadline_misses) / max(due, 1), tick, due)
+            w.loops[node] = (100.0 * (y.deadline_misses - x.deadline_misses) / max(due, 1), tick, due, cyc)
+        w.ticks_per_s = w.loops.get("controller/robot_1", (0.0, 0.0, 0, 0))[3] / dt
         for robot, xs in sorted(lat.items()):
             arr = np.array(xs) * 1e3
             w.latency[robot] = (float(np.median(arr)), float(np.percentile(arr, 99)), int(arr.size))
@@ -234,7 +237,9 @@ def measure(mode: str, extra_env: dict[str, str], seconds: float, warmup: float,
 
 
 def simulate_ticks(seconds: float = 4.0) -> dict[str, float]:
-    """Mean µs per tick of each node kind in `orbitemu simulate collision` (the same nodes, in-process)."""
+    """Mean CPU µs per tick of each node kind in `orbitemu simulate collision` (the same nodes, in-process), and
+    the simulating thread's CPU per period; CPU time, not wall time, so the comparison with the live threads'
+    `/proc` counters holds on a loaded machine."""
     from services.sim import Simulation
 
     sim = Simulation.of("collision")
@@ -245,17 +250,17 @@ def simulate_ticks(seconds: float = 4.0) -> dict[str, float]:
         orig = node.tick
 
         def timed(now_ns: int, _orig=orig, _kind=kind) -> None:  # type: ignore[no-untyped-def]
-            t = time.perf_counter_ns()
+            t = time.thread_time_ns()  # CPU time, as the live side's /proc counters (no preemption in it)
             _orig(now_ns)
-            cost.setdefault(_kind, []).append((time.perf_counter_ns() - t) / 1e3)
+            cost.setdefault(_kind, []).append((time.thread_time_ns() - t) / 1e3)
 
         node.tick = timed  # type: ignore[method-assign]
-    t0 = time.perf_counter()
+    t0 = time.thread_time()
     sim.run(seconds)
-    wall = time.perf_counter() - t0
+    cpu = time.thread_time() - t0
     sim.close()
     out = {k: float(np.mean(v[len(v) // 4:])) for k, v in cost.items()}  # past the warm-up and the first contact
-    out["main thread per period"] = wall / ((seconds + 0.5) / PERIOD_S) * 1e6
+    out["main thread per period"] = cpu / ((seconds + 0.5) / PERIOD_S) * 1e6
     return out
 
 
@@ -266,10 +271,13 @@ def report(w: Window) -> None:
     print(f"   the 500 Hz services' CPU {total:.0f} % of a core (the dashboard and the browser listed, not summed)")
     for n, (cpu, nt, cs) in sorted(w.processes.items()):
         print(f"   {n:22} {cpu:6.1f} % CPU  {nt:3d} threads  {cs:7.0f} context switches/s")
-    print(f"   main thread of robot_1's process: {w.main_us_per_period:.0f} µs CPU per 2 ms period, "
+    per_tick = w.main_us_per_period * 500.0 / w.ticks_per_s if w.ticks_per_s else 0.0
+    print(f"   main thread of robot_1's process: {w.main_us_per_period:.0f} µs CPU per 2 ms period "
+          f"({per_tick:.0f} µs per controller tick run: {w.ticks_per_s:.0f} ticks/s), "
           f"{w.main_cs_per_s:.0f} context switches/s")
-    for node, (miss, tick, due) in w.loops.items():
-        print(f"   {node:22} deadline misses {miss:6.3f} % of {due} due   mean tick {tick:6.0f} µs")
+    for node, (miss, tick, due, ran) in w.loops.items():
+        print(f"   {node:22} deadline misses {miss:6.3f} % of {due} due ({due - ran} skipped)   "
+              f"mean tick {tick:6.0f} µs (wall)")
     for robot, (med, p99, n) in w.latency.items():
         print(f"   latency {robot}: median {med:.2f} ms  p99 {p99:.2f} ms  (n={n})")
 
@@ -290,7 +298,7 @@ def main() -> int:
                     help="window of the --env variants [s] (default: --seconds)")
     args = ap.parse_args()
     sims = simulate_ticks()
-    print("orbitemu simulate collision, µs per tick: " + ", ".join(f"{k} {v:.0f}" for k, v in sims.items()))
+    print("orbitemu simulate collision, CPU µs per tick: " + ", ".join(f"{k} {v:.0f}" for k, v in sims.items()))
     modes = args.modes.split(",")
     configs: list[tuple[str, dict[str, str], bool, float]] = [(m, {}, False, args.seconds) for m in modes]
     if args.browser:
