@@ -296,7 +296,12 @@ def test_docking_miss_bounces_with_the_contact_restitution(docking_miss: Simulat
 
 @pytest.mark.live
 def test_live_docking_captures_and_the_stack_is_rigid() -> None:
-    with running_up("docking") as (_, tap, _ep):
+    # One process (`up --one-process`): the subject is the capture and the robots on the stack. With a process per
+    # node the five 500 Hz loops need more than the two cores of a small machine (measured on a quiet one: ODS
+    # 1.4 ms and controllers 3.6 ms mean tick, a third of the slots skipped, the robots held on stale targets);
+    # one process does the same nodes' work for about a third of the CPU (docs/benchmarks.md). The bounce below
+    # runs a process per node.
+    with running_up("docking", "--one-process") as (_, tap, _ep):
         tap.start()
         wait_until(lambda: (m := tap.last("emu/sat/sat1/state")) is not None and m.docked_with == "sat2"
                    and m.scenario_time_s > 5.6, 180, "the capture and 1 s of stack")

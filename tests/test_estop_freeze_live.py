@@ -101,7 +101,9 @@ def scenario_time(tap: object) -> float:
 
 @pytest.mark.timeout(600)
 @pytest.mark.parametrize("kind", [pytest.param("estop", marks=pytest.mark.unverified(
-    reason="merged tree: final velocity 6.5 % off the uninterrupted simulate run (bound 2 %)")), "pause"])
+    reason="lockstep contact on every interval: kicks gone (restitution 0.2018 for 0.2), but one satellite's final"
+    " velocity 1.7 % off simulate (the other 0.06 %): a state lost in transport lets one sensor step a longer"
+    " packet than the other (bound 1 %)")), "pause"])
 def test_live_stop_in_contact_freezes_and_resumes_to_the_simulated_outcome(
     kind: str, soft: tuple[str, dict[str, float]]
 ) -> None:

@@ -83,8 +83,9 @@ def interpolated(states: list[tuple[int, SatelliteState]], t_scn: float) -> np.n
 
 
 @pytest.mark.unverified(reason=(
-    "merged tree: sat2 sent 14 zero-force contact intervals before sat1's first (103 common of 117);"
-    " passed in the first full run, failed in the second"))
+    "with every contact interval in lockstep the physics checks pass; under normal scheduling on a 2-core machine"
+    " the five per-node processes overload it (controllers 3.6 ms mean tick for a 2 ms period) and the tracking"
+    " maximum was 12.5 mm against the 10 mm bound (RMS 1.6 mm within its 2 mm)"))
 def test_collision_live_matches_physics_and_simulation() -> None:
     """Live collision: equal and opposite wrenches, velocities reverse as e implies, robots track within
     10 mm / 2 mm RMS; and the live trajectories agree with `simulate`:

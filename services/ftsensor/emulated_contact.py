@@ -138,22 +138,29 @@ class StateContact:
         t = own.scenario_time_s
         if other.scenario_time_s != t or (self._t_last is not None and t == self._t_last):
             return False
-        if self._t_last is not None and t < self._t_last:
+        if self._t_last is not None and t < self._t_last:  # a reset: nothing of the old run is sent again
             self.model.reset()
             self._t_last = None
-        t_prev, self._t_last = self._t_last, t
-        if own.run_state != "running":
             self.clear()
-            self.engaged = False
+            self.apply_from_s = None
+        if own.run_state != "running" or other.run_state != "running":
+            # nothing moves: no wrench, and the scenario time is not consumed. The running state at this time
+            # (lost, or overtaken in a full inbox while the ODS publishes its paused states) may still come
+            # after a resume, and its packet is the one the ODS then waits for; an engaged contact stays engaged
+            # (had a paused pair ended it, the ODS would leave contact mode on the resume and integrate the
+            # bodies into each other unopposed: measured live, restitution 0.8–4.7 instead of 0.2)
             return False
-        if self._far_apart(own, other, t - t_prev if t_prev is not None else self.hold_s):
-            self.force_lab, self.torque_lab = _ZERO, _ZERO  # nothing can touch before the next pair: no work
-            self.engaged = False
-            return True
+        t_prev, self._t_last = self._t_last, t
         # packets tile scenario time: this one covers [t_prev + lead, t + lead) (regular states 2 ms apart and a
-        # 2 ms lead: [t, t + 2 ms), i.e. the force over the next ODS tick from the state at its start)
+        # 2 ms lead: [t, t + 2 ms), i.e. the force over the next ODS tick from the state at its start). Every
+        # pair has its packet, zero force when far apart: the ODS integrates no interval without it (lockstep)
         duration = t - t_prev if t_prev is not None else self.hold_s
         start = t + self.lead_s - duration
+        if self._far_apart(own, other, duration):
+            self.force_lab, self.torque_lab = _ZERO, _ZERO  # nothing can touch before the next pair: no work
+            self.apply_from_s, self.apply_for_s = start, duration
+            self.engaged = False
+            return True
         a, b = (own, other) if self.own_is_a else (other, own)
         if lab_T_R is not self._lab_src or self._lab is None:
             self._lab_src, self._lab = lab_T_R, pose_of_se3(lab_T_R)

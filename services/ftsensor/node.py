@@ -434,12 +434,15 @@ class FtSensorNode(Node):
             heard_ns = min(self._own_heard_ns, self._other_heard_ns)
             if stepped:
                 self._contact_updated_ns = now_ns
-                contacts = [(_floats3(f), _floats3(t), (start, dur) if engaged and start is not None else None)
-                            for f, t, start, dur, engaged in stepped]
+                # every stepped pair's packet is tagged with its interval, engaged or not (lockstep: the ODS waits
+                # for each one, so it can never integrate ahead of a sensor that lags and meet the first touch
+                # unopposed; measured live before, on an overloaded 2-core machine: restitution 0.3–4.7 for 0.2)
+                contacts = [(_floats3(f), _floats3(t), (start, dur) if start is not None else None)
+                            for f, t, start, dur, _engaged in stepped]
             elif now_ns - max(self._contact_updated_ns, heard_ns) > CONTACT_HOLD_TIMEOUT_S * 1e9:
                 sc.clear()  # no new state pair for long: never hold a contact force on old information
                 sc.engaged = False
-            elif sc.engaged and sc.apply_from_s is not None:  # still felt; the same packet again (the ODS de-dups)
+            elif sc.apply_from_s is not None:  # no new pair: the same packet again (the ODS de-dups)
                 contacts = [(_floats3(sc.force_lab), _floats3(sc.torque_lab), (sc.apply_from_s, sc.apply_for_s))]
         if push_tag is not None and not any(tag is not None for _, _, tag in contacts):
             contacts = [((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), push_tag)]

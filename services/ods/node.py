@@ -458,8 +458,13 @@ class OdsNode(Node):
                                            msg.apply_for_s)
                 if routed == "packet":
                     self._in_contact[i] = self._in_contact[i] or running
-                else:
+                elif not msg.faulty:  # a valid measured wrench: this satellite's sensor is not in lockstep
                     self._in_contact[i] = self._in_contact[i] and not running
+                # a faulty reading (tagged or not) changes nothing: the interval it was for is waited for, never
+                # integrated without its wrench (a sensor without a fresh robot state sends faulty, untagged
+                # readings; ending the contact on them let the bodies run into each other unopposed: measured
+                # live on an overloaded machine, restitution 0.4–0.5 for 0.2). A fault that lasts pauses.
+
         self.forces.sample(now_s)
         self._stale = self.wrenches.stale
         if self.forces.held.active():
