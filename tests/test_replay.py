@@ -8,11 +8,13 @@ clock: feeding the recorded wrenches back through the ODS engine must reproduce 
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -56,6 +58,25 @@ def _recording(path: Path, n: int = 160) -> None:
                 w.write_msg("emu/estop", m.EStop(stamp, engaged=True, source="test"), t)
 
 
+@contextlib.contextmanager
+def cpus_kept_awake() -> Iterator[None]:
+    """One SCHED_IDLE busy loop per CPU while inside (bounded: they end with the block, or after 120 s).
+
+    In a virtual machine an idle vCPU halts, and the first message after an idle gap of 5–13 ms waited for its
+    vCPU to be woken: measured, 3–7 of 160 messages 6–12 ms late at the receiver while the replayer itself was at
+    most 3.3 ms late. A SCHED_IDLE task never delays a runnable normal or real-time thread; it only keeps the CPU
+    from halting (what `idle=poll` would do for the whole machine)."""
+    code = ("import os, time\nos.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))\n"
+            "end = time.monotonic() + 120\nwhile time.monotonic() < end: pass\n")
+    spinners = [subprocess.Popen([sys.executable, "-c", code]) for _ in range(os.cpu_count() or 1)]
+    try:
+        yield
+    finally:
+        for p in spinners:
+            p.kill()
+            p.wait(timeout=10)
+
+
 def _run_replay(path: Path, speed: float) -> tuple[list[tuple[str, bytes, int]], str]:
     port = free_port()
     got: list[tuple[str, bytes, int]] = []
@@ -70,7 +91,7 @@ def _run_replay(path: Path, speed: float) -> tuple[list[tuple[str, bytes, int]],
     # replay's, not the 2-core machine's other load (unprivileged: normal scheduling, the same assertions).
     rt = ["--rt-priority", "20"] if os.geteuid() == 0 else []
     with zenoh.open(make_config(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)))) as session, \
-            realtime_threads(20):
+            realtime_threads(20), cpus_kept_awake():
         sub = session.declare_subscriber("emu/**", on_sample)
         proc = subprocess.Popen([sys.executable, "-m", "services.cli", "replay", str(path), "--speed", str(speed),
                                  "--connect", f"tcp/127.0.0.1:{port}", "--start-delay", "1.0", *rt],

@@ -107,9 +107,8 @@ def replay(
             and not any(key_matches(p, x[1]) for p in excl)]
     if not msgs:
         return ReplayStats(0, 0.0, 0.0, 0.0)
-    # express: each message leaves when it is due, not batched with the next ones (timing is the point of a replay)
     pubs = {key: session.declare_publisher(key, encoding=zenoh.Encoding.APPLICATION_JSON,
-                                           congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+                                           congestion_control=zenoh.CongestionControl.BLOCK)
             for key in dict.fromkeys(x[1] for x in msgs)}
     time.sleep(start_delay_s)
     log0 = msgs[0][0]
