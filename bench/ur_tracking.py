@@ -11,7 +11,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from services.recorder.metrics import compute_metrics
 from services.sim import Simulation
-from tests.test_ur_hardware_path import rig_for, ur_scenario
+from tests.ftsensor.test_ur_hardware_path import rig_for, ur_scenario
 
 
 def main() -> int:

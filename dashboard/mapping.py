@@ -1,7 +1,7 @@
 """Pure mapping from orbitemu messages to what the dashboard shows: scene poses, plot series, health rows.
 
 No viser, no zenoh, no clock: every function takes its inputs (messages, times) and returns numbers, so the
-whole dashboard logic is unit-tested without a browser (`tests/test_dashboard_mapping.py`). The viser app
+whole dashboard logic is unit-tested without a browser (`tests/dashboard/test_dashboard_mapping.py`). The viser app
 (`dashboard.app`) only copies these numbers into scene handles and GUI widgets.
 
 Conventions (docs/conventions.md): transforms are `pin.SE3` named by frame pair (`lab_T_R` = pose of R in the

@@ -61,7 +61,7 @@ def decoders(key: str) -> list[str]:
     """The services of `up collision --headless` that decode `key`: each satellite's state by its controller and
     both sensors (the emulated contact, `pose_source = "ods"`), its wrench by the ODS, each robot's state by its
     own sensor, the e-stop by the controllers. Nobody decodes targets, raw wrenches and statuses headless (the
-    dashboard and the recorder would; their counting is tested offline in tests/test_input_totality.py)."""
+    dashboard and the recorder would; their counting is tested offline in tests/run/test_input_totality.py)."""
     sc = load_scenario("collision")
     keys = Keys()
     out: list[str] = []

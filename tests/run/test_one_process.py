@@ -1,6 +1,6 @@
 """`orbitemu up collision --headless --one-process`: every node in ONE `orbitemu host` process, end to end.
 
-The physics outcome the per-process live test checks (tests/test_live_up.py, its helpers reused): Newton's third
+The physics outcome the per-process live test checks (tests/run/test_live_up.py, its helpers reused): Newton's third
 law across the two sensors, momentum conserved through the impact, the restitution of the scenario; the e-stop
 through `orbitemu ctl` (a real process, over Zenoh) holds both robots and freezes the ODS; the queryables answer
 from the outside; and the supervisor runs exactly one child for the five nodes. Only what a loaded 2-core machine
@@ -18,11 +18,11 @@ import numpy as np
 import pytest
 
 from services.interfaces.messages import GainsReply, GainsRequest, PlanReply, PlanRequest, RobotState
+from tests.run.test_live_up import COLLISION_SERVICES, assert_equal_and_opposite, scenario_time, velocity_at
 from tests.support import child_pids, running_up, wait_until
-from tests.test_live_up import COLLISION_SERVICES, assert_equal_and_opposite, scenario_time, velocity_at
 
 pytestmark = pytest.mark.live
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def children_of(pid: int) -> list[int]:

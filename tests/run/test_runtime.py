@@ -209,7 +209,7 @@ def test_logfmt_lines_carry_fields() -> None:
 def test_every_command_has_help(cmd: str) -> None:
     """`orbitemu CMD --help` works for every subcommand."""
     out = subprocess.run([sys.executable, "-m", "services.cli", cmd, "--help"], capture_output=True, text=True,
-                         timeout=60, cwd=Path(__file__).resolve().parents[1])
+                         timeout=60, cwd=Path(__file__).resolve().parents[2])
     assert out.returncode == 0, out.stderr
     assert "usage:" in out.stdout
 
@@ -219,7 +219,7 @@ def test_service_refuses_a_bad_config_file(tmp_path: Path) -> None:
     bad = tmp_path / "ctl.toml"
     bad.write_text('scenario = "collision"\nid = "robot_1"\nlog_levle = "debug"\n')
     out = subprocess.run([sys.executable, "-m", "services.cli", "controller", "--config", str(bad)],
-                         capture_output=True, text=True, timeout=60, cwd=Path(__file__).resolve().parents[1])
+                         capture_output=True, text=True, timeout=60, cwd=Path(__file__).resolve().parents[2])
     assert out.returncode == 2 and "log_levle" in out.stderr and "ctl.toml" in out.stderr, out.stderr
     assert "Traceback" not in out.stderr
 
@@ -276,7 +276,7 @@ def test_realtime_puts_every_thread_under_fifo_and_locks_memory() -> None:
         "print(repr(problem), len(pols), all(p == (os.SCHED_FIFO, 7) for p in pols.values()), int(lck) > 0)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
-                         cwd=Path(__file__).resolve().parents[1])
+                         cwd=Path(__file__).resolve().parents[2])
     assert out.returncode == 0, out.stderr
     problem, threads, all_fifo, locked = out.stdout.split()
     if os.geteuid() != 0:

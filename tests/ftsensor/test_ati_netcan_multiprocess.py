@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 GROUP = "239.74.163.2"  # python-can's default IPv4 group; only ever joined inside the private namespace
 
 EMULATOR = """

@@ -191,7 +191,7 @@ def test_track_cli_with_lab_and_servo_model(tmp_path: Path, capsys: pytest.Captu
     assert track_main([str(path), "--out", str(out), "--servo-model", "0.1038,3.86e-4"]) == 0
     assert "rotation RMS" in capsys.readouterr().out
     lab = tmp_path / "lab.toml"
-    lab.write_text((Path(__file__).resolve().parents[1] / "deploy/labs/default.toml").read_text())
+    lab.write_text((Path(__file__).resolve().parents[2] / "deploy/labs/default.toml").read_text())
     with pytest.raises(SystemExit) as exc:
         track_main([str(path), "--out", str(out), "--force", "--lab", str(lab), "--robot", "robot_1"])
     assert exc.value.code == 2 and "orbitemu identify --robot robot_1" in capsys.readouterr().err

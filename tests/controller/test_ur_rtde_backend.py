@@ -21,7 +21,7 @@ from services.controller.backends import rtde_module, ur_rtde
 from services.controller.backends.ur_rtde import UrRtdeParams, UrRtdeRobot, robot_mode_name
 from tests.fakes import fake_rtde
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture

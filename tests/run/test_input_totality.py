@@ -444,7 +444,7 @@ def test_reloads_take_the_one_load_path_allowed_files_off_the_loop(tmp_path: Pat
     from services.scenario_loader import ScenarioLoader
 
     outside = tmp_path / "elsewhere.toml"
-    outside.write_text((Path(__file__).resolve().parents[1] / "scenarios" / "collision.toml").read_text())
+    outside.write_text((Path(__file__).resolve().parents[2] / "scenarios" / "collision.toml").read_text())
     bus = LocalBus(SimClock(0))
     keys = Keys()
     plan = load_plan("collision")

@@ -93,7 +93,7 @@ def test_free_floating_robot_tracks_the_satellite(free_floating: Simulation) -> 
 
 def test_collision_wrenches_are_equal_and_opposite(collision: Simulation) -> None:
     """Newton's third law through two independent simulated sensors: per contact interval, and in total."""
-    from tests.test_live_up import assert_equal_and_opposite
+    from tests.run.test_live_up import assert_equal_and_opposite
 
     assert_equal_and_opposite(collision.messages)
     w1 = [m for _, m in series(collision, "emu/sat/sat1/wrench") if not m.faulty]
@@ -190,7 +190,7 @@ def test_ctrl_c_leaves_a_complete_recording(tmp_path: Path) -> None:
     out = tmp_path / "run.mcap"
     proc = subprocess.Popen(
         [sys.executable, "-m", "services.cli", "simulate", "collision", "--duration", "600", "--out", str(out),
-         "--no-progress"], cwd=Path(__file__).resolve().parents[1], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+         "--no-progress"], cwd=Path(__file__).resolve().parents[2], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
         start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:

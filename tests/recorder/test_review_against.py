@@ -26,7 +26,7 @@ from services.recorder.review import main as review_main
 from services.recorder.review import review
 from services.recorder.writer import RecordingWriter, attachments_for
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 W = 0.1  # satellite spin about z [rad/s]
 
 

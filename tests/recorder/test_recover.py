@@ -24,7 +24,7 @@ from services.recorder.reading import RecordingTruncatedWarning, load_recording
 from services.recorder.recover import is_complete, recover, scan
 from services.recorder.writer import RecordingWriter
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 PUBLISHER = r"""
 import sys, time, zenoh

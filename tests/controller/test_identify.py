@@ -21,7 +21,7 @@ from services.controller.ur10e import build_ur10e
 from services.interfaces.lab import load_lab
 from tests.fakes import fake_rtde
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 MODEL = build_ur10e()
 
 

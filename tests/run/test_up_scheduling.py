@@ -14,7 +14,7 @@ import pytest
 
 from services.up import RT_AUTO, RT_AUTO_PRIORITY, resolve_rt_priority, rt_permitted, rt_priority_arg
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_the_argument_takes_auto_off_or_a_priority() -> None:

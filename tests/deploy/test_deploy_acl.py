@@ -2,7 +2,7 @@
 real sessions with the installed machine files and real lab certificates. A receiver (controller robot_1's
 identity) hears the ODS's satellite state and the operator's e-stop, and nothing of the same keys from a valid
 certificate of another identity (sensor ft_1's); only the operator's scenario query is answered; a session
-without a certificate does not connect at all. The full two-computer version is tests/test_two_host.py."""
+without a certificate does not connect at all. The full two-computer version is tests/deploy/test_two_host.py."""
 
 from __future__ import annotations
 

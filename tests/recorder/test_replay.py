@@ -33,7 +33,7 @@ from services.runtime.clock import SimClock
 from services.runtime.zenoh_bus import ZenohOptions, make_config
 from tests.support import free_port, realtime_threads
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 T0 = 1_800_000_000_000_000_000
 
 

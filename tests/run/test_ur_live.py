@@ -24,8 +24,8 @@ from services.interfaces.messages import EStop, OdsControlReply, RobotState, Sat
 from services.interfaces.scenario import load_scenario
 from services.runtime.zenoh_bus import QueryError
 from tests.fakes import fake_rtde
+from tests.ftsensor.test_ur_hardware_path import q_at
 from tests.support import Proc, running_up, wait_until
-from tests.test_ur_hardware_path import q_at
 
 pytestmark = pytest.mark.live
 

@@ -1,5 +1,5 @@
 """Rendezvous guidance core: the pure laws (services.core.rendezvous) and the thruster model
-(services.core.thrusters). The guidance flown in the ODS and the scenario: tests/test_rendezvous.py.
+(services.core.thrusters). The guidance flown in the ODS and the scenario: tests/ods/test_rendezvous.py.
 
 Truths: an independent numerical integration of eqs. (1)–(3) (scipy solve_ivp at rtol 1e-12) for the two-impulse
 transfer, the ODS engine itself for an ideal (one-step) thruster, and the thruster limits by construction.

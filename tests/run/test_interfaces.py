@@ -22,7 +22,7 @@ from services.interfaces.scenario import list_scenarios, load_scenario
 from services.interfaces.tomlconfig import ConfigError, loads
 from services.runtime.bus import key_matches
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def sample(typ: type[msgspec.Struct]) -> msgspec.Struct:

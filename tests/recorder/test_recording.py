@@ -21,7 +21,7 @@ from services.interfaces import messages as m
 from services.recorder.reading import load_recording
 from services.recorder.writer import RecordingWriter, attachments_for, recording_parts
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 T0 = 1_800_000_000_000_000_000
 
 

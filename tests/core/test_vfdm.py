@@ -224,7 +224,7 @@ def test_pure_core_imports_only_stdlib_numpy_pinocchio() -> None:
     import sys
     from pathlib import Path
 
-    core = Path(__file__).resolve().parents[1] / "services" / "core"
+    core = Path(__file__).resolve().parents[2] / "services" / "core"
     allowed = {"numpy", "pinocchio", "numba", "services"}
     for name in ("ik.py", "vfdm.py", "ik_baselines.py"):
         tree = ast.parse((core / name).read_text())

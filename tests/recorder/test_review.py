@@ -22,7 +22,7 @@ from services.recorder.reading import inputs_from_messages
 from services.recorder.review import main as review_main
 from services.recorder.writer import SIMULATE_METRICS_METADATA, RecordingWriter, attachments_for
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 E = 0.2
 
 
