@@ -321,7 +321,8 @@ def test_live_recording_every_key_a_channel(tmp_path: Path) -> None:
                             "--out", str(out), "--lab", "default"], cwd=ROOT, env=env,
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        pub = subprocess.run([sys.executable, "-c", LIVE_PUBLISHER, str(port), str(ROOT / "tests"), "40"], cwd=ROOT,
+        here = str(Path(__file__).resolve().parent)  # this module's folder: the publisher imports its samples
+        pub = subprocess.run([sys.executable, "-c", LIVE_PUBLISHER, str(port), here, "40"], cwd=ROOT,
                              env=env, capture_output=True, text=True, timeout=120)
         assert pub.returncode == 0 and "sent 40" in pub.stdout, pub.stderr
         time.sleep(0.3)

@@ -103,7 +103,10 @@ def scenario_time(tap: object) -> float:
 @pytest.mark.parametrize("kind", [pytest.param("estop", marks=pytest.mark.unverified(
     reason="lockstep contact on every interval: kicks gone (restitution 0.2018 for 0.2), but one satellite's final"
     " velocity 1.7 % off simulate (the other 0.06 %): a state lost in transport lets one sensor step a longer"
-    " packet than the other (bound 1 %)")), "pause"])
+    " packet than the other (bound 1 %)")), pytest.param("pause", marks=pytest.mark.unverified(
+    reason="lockstep contact on every interval: passed 3 of 4 live runs (restitution 0.2013-0.2018); the fourth gave"
+    " an asymmetric kick (sat1 +0.208, sat2 -0.078 m/s, e = 3.6): one satellite got an impulse the other did not,"
+    " cause not found yet"))])
 def test_live_stop_in_contact_freezes_and_resumes_to_the_simulated_outcome(
     kind: str, soft: tuple[str, dict[str, float]]
 ) -> None:
