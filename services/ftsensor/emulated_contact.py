@@ -63,7 +63,7 @@ class StateContact:
 
     #: Unmatched states kept waiting for their partner.
     MAX_PENDING = 16
-    #: The pair is "engaged" (its packets go out, zero force included, so the ODS steps in lockstep with them)
+    #: The pair is "engaged" (reported with each packet; every pair's packet goes out, zero force included)
     #: when the boxes' face-axis separation is within this many seconds of closing at the current speed, plus a
     #: margin: a late first contact packet can then never let the bodies interpenetrate unopposed.
     ENGAGE_HORIZON_S = 0.03
