@@ -32,7 +32,7 @@ import hashlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, TypeVar, cast
+from typing import Any, Literal, TypeVar, cast
 
 import msgspec
 import numpy as np
@@ -47,6 +47,7 @@ from services.core.ik import IKGains
 from services.core.ik_baselines import BaselineParams
 from services.core.push import Push
 from services.core.rendezvous import GuidanceParams
+from services.core.restitution_shaping import ShapingParams
 from services.core.thrusters import ThrusterModel
 from services.core.vfdm import VfdmParams, VirtualModelParams
 from services.core.wrench import ProcessorConfig
@@ -174,6 +175,10 @@ class OdsPlan:
     time_scale: float = 1.0
     #: the satellite pairs whose docking ports can capture (empty: the free-body engine)
     dock_pairs: tuple[DockPair, ...] = ()
+    #: `[contact] compensation = "restitution"`: the pairs of sensed satellites (indices) whose measured contact
+    #: returns at most e² of the energy it absorbed, and how (services/core/restitution_shaping.py)
+    shaped_pairs: tuple[tuple[int, int], ...] = ()
+    shaping: ShapingParams | None = None
 
     @property
     def engine(self) -> Literal["free", "docking"]:
@@ -292,6 +297,8 @@ class SensorPlan:
     flange_T_sensor: pin.SE3 = field(default_factory=pin.SE3.Identity)
     #: the lab's identified payload [kg] (backend `ur`: the robot's own payload setting must match it)
     payload_mass_kg: float = 0.0
+    #: `[contact] added_delay_s`: the simulated loop delay of the sim backend's readings [s]
+    added_delay_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -467,6 +474,19 @@ def _contact_params(scenario: Scenario) -> ContactParams:
     )
 
 
+def _shaping(scenario: Scenario, sats: Sequence[SatellitePlan]) -> dict[str, Any]:
+    """`OdsPlan.shaped_pairs`, `shaping`: every pair of sensed satellites, unless `[contact] compensation` is
+    "none" (a measured contact between them returns at most e² of what it absorbed)."""
+    c = scenario.contact
+    sensed = [i for i, s in enumerate(sats) if s.sensor]
+    if c.compensation == "none" or len(sensed) < 2:
+        return {}
+    pairs = tuple((a, b) for k, a in enumerate(sensed) for b in sensed[k + 1:])
+    e = float(_or(c.restitution, ContactParams().restitution))
+    return {"shaped_pairs": pairs,
+            "shaping": ShapingParams(restitution=e, threshold_n=c.touch_threshold_n, release_s=c.release_s)}
+
+
 def _solver_plan(scenario: Scenario, robot_id: str) -> SolverPlan:
     r = scenario.robot_by_id(robot_id)
     g, vm = r.gains, r.virtual_model
@@ -613,6 +633,7 @@ def compile_plan(scenario: Scenario, lab: Lab, overrides: Overrides | None = Non
         lockstep_contact=scenario.contact.pose_source == "ods" and sum(1 for s in sats if s.sensor) > 1,
         require_recorder=ov.require_recorder,
         time_scale=time_scale, dock_pairs=dock_pairs([s.docking for s in sats]),
+        **_shaping(scenario, sats),
     )
     contact = _contact_params(scenario)
     gravity = (0.0, 0.0, -lab.lab.gravity_mps2)
@@ -687,6 +708,7 @@ def compile_plan(scenario: Scenario, lab: Lab, overrides: Overrides | None = Non
                 ur_rtde=lab_robot.ur_rtde if backend_s == "ur" else None,
                 flange_T_sensor=lab_robot.flange_T_sensor.se3(),
                 payload_mass_kg=lab_robot.payload_mass_kg,
+                added_delay_s=scenario.contact.added_delay_s,
             )
     dash = DashboardPlan(
         scenario=version, lab_T_R=lab.lab_T_R(),

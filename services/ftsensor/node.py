@@ -20,6 +20,7 @@ from __future__ import annotations
 import logging
 import math
 import sys
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol, TypeVar
@@ -81,6 +82,8 @@ ROBOT_STATE_TIMEOUT_S = 0.5
 #: lockstep — dropping it took the ODS out of contact mode, and the resumed ODS then integrated ahead of the
 #: packets (the "46 m kick", docs/ods.md).
 CONTACT_HOLD_TIMEOUT_S = 0.5
+#: `[contact] added_delay_s` at most [s] (the simulated loop delay: a study knob, not a transport model)
+MAX_ADDED_DELAY_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -116,10 +119,16 @@ class SimBackend:
 
     name = "sim"
 
-    def __init__(self, sensor: SimSensor, sensor_T_com: pin.SE3, lab_T_R: pin.SE3) -> None:
+    def __init__(self, sensor: SimSensor, sensor_T_com: pin.SE3, lab_T_R: pin.SE3, delay_s: float = 0.0) -> None:
+        """`delay_s` [s] ≥ 0: each reading is the one felt `delay_s` earlier (`[contact] added_delay_s`, the loop
+        delay of a real cell for studying its effect on a contact), linear between the two bracketing readings."""
+        if not (math.isfinite(delay_s) and 0.0 <= delay_s <= MAX_ADDED_DELAY_S):
+            raise ValueError(f"delay_s must be in [0, {MAX_ADDED_DELAY_S}] s, got {delay_s!r}")
         self.sensor, self.sensor_T_com, self.lab_T_R = sensor, sensor_T_com, lab_T_R
         self._sensor_T_com = pose_of_se3(sensor_T_com)
         self._lab_R_R: Mat3 = pose_of_se3(lab_T_R)[0]
+        self.delay_s = float(delay_s)
+        self._felt: deque[tuple[float, RawSample]] = deque()  # (time felt, reading), oldest first
 
     def wrench_felt(self, now_s: float, world: SensedWorld) -> tuple[Vec3, Vec3]:
         """The sensor-frame reading for this cycle (pushes added as a COM wrench in lab axes)."""
@@ -137,12 +146,36 @@ class SimBackend:
         return force, torque
 
     def read(self, now_s: float, world: SensedWorld | None) -> RawSample:
-        """A reading, or a faulty sample when the world is unknown (no robot state)."""
+        """A reading, or a faulty sample when the world is unknown (no robot state); with a delay, the reading
+        felt `delay_s` ago (faulty until one that old exists)."""
         if world is None:
             nan = (math.nan, math.nan, math.nan)
-            return RawSample(nan, nan, faulty=True, error="no robot state")
-        f, t = self.wrench_felt(now_s, world)
-        return RawSample(f, t)
+            sample = RawSample(nan, nan, faulty=True, error="no robot state")
+        else:
+            f, t = self.wrench_felt(now_s, world)
+            sample = RawSample(f, t)
+        return sample if self.delay_s == 0.0 else self._delayed(now_s, sample)
+
+    def _delayed(self, now_s: float, sample: RawSample) -> RawSample:
+        """The reading at `now_s − delay_s`, linear between the readings felt just before and after it."""
+        felt = self._felt
+        if felt and now_s < felt[-1][0]:  # time went back (a new run): the old readings are of another world
+            felt.clear()
+        felt.append((now_s, sample))
+        t_want = now_s - self.delay_s
+        while len(felt) > 1 and felt[1][0] <= t_want:
+            felt.popleft()
+        t0, s0 = felt[0]
+        if t0 > t_want + 1e-12:
+            nan = (math.nan, math.nan, math.nan)
+            return RawSample(nan, nan, faulty=True, error="delay line filling")
+        if len(felt) == 1 or t0 >= t_want or s0.faulty or felt[1][1].faulty:
+            return s0
+        t1, s1 = felt[1]
+        a = (t_want - t0) / (t1 - t0)
+        f0, f1, q0, q1 = _floats3(s0.force), _floats3(s1.force), _floats3(s0.torque), _floats3(s1.torque)
+        return RawSample(tuple(x + a * (y - x) for x, y in zip(f0, f1, strict=True)),  # type: ignore[arg-type]
+                         tuple(x + a * (y - x) for x, y in zip(q0, q1, strict=True)))  # type: ignore[arg-type]
 
     def close(self) -> None:
         """Nothing to release."""
@@ -248,7 +281,8 @@ class FtSensorNode(Node):
         self._lab_T_base = pose_of_se3(self.lab_T_base)
         self._com_T_sensor = pose_of_se3(self.com_T_sensor)
         self.pose_source = plan.contact.pose_source
-        sim = SimBackend(SimSensor(plan.sim, rng_seed=plan.rng_seed), self.sensor_T_com, self.lab_T_R)
+        sim = SimBackend(SimSensor(plan.sim, rng_seed=plan.rng_seed), self.sensor_T_com, self.lab_T_R,
+                         delay_s=plan.added_delay_s)
         old: SensorBackend | None = getattr(self, "backend", None)
         if old is None:
             self.backend: SensorBackend = backend_factory(sim) if backend_factory is not None else sim

@@ -331,6 +331,17 @@ class Contact(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     #: physical truth of a HIL lab, delayed by the servo lag) or the satellites' ODS poses at this instant
     #: ("ods", the undelayed emulated poses). See docs/ftsensor.md for the measured effect on restitution.
     pose_source: Literal["actual", "ods"] = "actual"
+    #: What the ODS does with a *measured* contact between two sensed satellites (a real F/T sensor, or the sim
+    #: sensor with pose_source = "actual"): "restitution" returns at most e² of the energy the contact absorbed
+    #: (e = `restitution`; the delay of the robots' poses would add energy, services/core/restitution_shaping.py),
+    #: "none" applies the measured wrench as it is (for comparison).
+    compensation: Literal["restitution", "none"] = "restitution"
+    #: force [N] above which both sensors count as touching for the compensation (above the sensors' noise)
+    touch_threshold_n: Annotated[float, msgspec.Meta(gt=0.0, le=100.0)] = 0.2
+    #: how long [s] both forces must stay below the threshold for the contact to end (compensation)
+    release_s: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.05
+    #: simulated loop delay [s] added to every sim sensor's reading (studies of the compensation; not for hardware)
+    added_delay_s: Annotated[float, msgspec.Meta(ge=0.0, le=0.5)] = 0.0
 
 
 class Scenario(msgspec.Struct, forbid_unknown_fields=True, frozen=True):

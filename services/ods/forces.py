@@ -4,7 +4,8 @@ external force and torque on each satellite at its COM, R axes).
 A source adds its wrench averaged over one step [t0, t0 + step) into the (N, 3) force and torque arrays:
 
 * `HeldContactWrench`: the measured contact wrench of each sensor (`WrenchInput`: zero-order hold, stale after
-  the timeout, scaled), sampled once per ODS tick;
+  the timeout, scaled), sampled once per ODS tick; a contact between two sensed satellites shaped to the
+  scenario's restitution (`services.core.restitution_shaping`: the robots' lag would add energy);
 * `ContactPacketSource`: emulated contact impulses, each applied exactly once over the scenario-time interval it
   was computed for (`ContactPackets`);
 * `ScriptedPushes`: the scenario's pushes that no sensor feels (`services.core.push.PushSchedule`);
@@ -31,6 +32,7 @@ import numpy as np
 from services.core.attitude import quaternion_to_matrix
 from services.core.push import Push, PushSchedule
 from services.core.rendezvous import GuidanceCommand, RendezvousGuidance
+from services.core.restitution_shaping import PairShaper
 from services.ods.wrench_input import ContactPackets, WrenchInput
 
 if TYPE_CHECKING:
@@ -57,16 +59,25 @@ class ForceSource(ABC):
         """Forget the state (scenario reset)."""
 
 
+#: The engine's state as the guidance reads it: per satellite (position, velocity, orientation xyzw, rate) in R
+#: (`OdsEngine.rows`).
+EngineRows = Callable[[], list[tuple[list[float], list[float], list[float], list[float]]]]
+
+
 class HeldContactWrench(ForceSource):
     """Measured contact wrenches: zero-order hold with staleness (`WrenchInput`), the same for every step of a
-    tick."""
+    tick; a contact between the two satellites of a shaped pair returns at most e² of the energy it absorbed
+    (`PairShaper`, `[contact] compensation`), judged step by step on the engine's velocities."""
 
     name = "held_contact_wrench"
 
-    def __init__(self, wrenches: WrenchInput) -> None:
+    def __init__(self, wrenches: WrenchInput, shapers: Sequence[PairShaper] = ()) -> None:
         self.input = wrenches
         n = wrenches.n_sats
         self.force, self.torque = np.zeros((n, 3)), np.zeros((n, 3))
+        self.shapers = list(shapers)
+        self.state: EngineRows | None = None
+        self._k = np.ones((n, 1))
 
     def sample(self, now_s: float) -> None:
         """Take the held wrenches at `now_s` (stale ones count as zero)."""
@@ -77,16 +88,46 @@ class HeldContactWrench(ForceSource):
         return bool(np.count_nonzero(self.force) or np.count_nonzero(self.torque))  # = .any(), faster
 
     def add(self, t0_s: float, step_s: float, force: np.ndarray, torque: np.ndarray) -> bool:
-        """Add the held wrench."""
-        np.add(force, self.force, out=force)
-        np.add(torque, self.torque, out=torque)
+        """Add the held wrench (a shaped pair's scaled by its `PairShaper`)."""
+        k = self._shape(step_s) if self.shapers else None
+        if k is None:
+            np.add(force, self.force, out=force)
+            np.add(torque, self.torque, out=torque)
+        else:
+            force += self.force * k
+            torque += self.torque * k
         return False  # its activity is judged once per tick (`active`)
 
+    def _shape(self, step_s: float) -> np.ndarray | None:
+        """Per satellite the factor of its measured wrench over this step ((N, 1)), or None if all are 1."""
+        f, t = self.force, self.torque
+        rows = None
+        k = None
+        for sh in self.shapers:
+            i, j = sh.i, sh.j
+            if not sh.engaged and not (np.count_nonzero(f[i]) and np.count_nonzero(f[j])):
+                continue  # nothing of this pair in flight and not both touching: the measured wrench as it is
+            if rows is None:
+                if self.state is None:
+                    raise RuntimeError("HeldContactWrench: no engine state bound (ExternalForces.bind_state)")
+                rows = self.state()
+            ri, rj = rows[i], rows[j]
+            s = sh.scale(step_s, f[i].tolist(), t[i].tolist(), f[j].tolist(), t[j].tolist(), ri[1], ri[3], rj[1],
+                         rj[3])
+            if s != 1.0:
+                if k is None:
+                    k = self._k
+                    k.fill(1.0)
+                k[i, 0], k[j, 0] = min(k[i, 0], s), min(k[j, 0], s)
+        return k
+
     def reset(self) -> None:
-        """Forget the held wrenches."""
+        """Forget the held wrenches and any contact in progress."""
         self.input.clear()
         self.force[:] = 0.0
         self.torque[:] = 0.0
+        for sh in self.shapers:
+            sh.reset()
 
 
 class ContactPacketSource(ForceSource):
@@ -129,11 +170,6 @@ class ScriptedPushes(ForceSource):
         np.add(force, pf, out=force)
         np.add(torque, pt, out=torque)
         return bool(np.count_nonzero(pf))
-
-
-#: The engine's state as the guidance reads it: per satellite (position, velocity, orientation xyzw, rate) in R
-#: (`OdsEngine.rows`).
-EngineRows = Callable[[], list[tuple[list[float], list[float], list[float], list[float]]]]
 
 
 class ThrusterSource(ForceSource):
@@ -218,6 +254,7 @@ class ExternalForces:
         bind their engine, and re-bind when they replace it)."""
         if self.thrusters is not None:
             self.thrusters.state = rows
+        self.held.state = rows
 
     def awaited_packets(self, in_contact: Sequence[bool]) -> list[int]:
         """Satellites in an emulated contact whose next packet has not arrived yet (the ODS holds the step for
@@ -270,7 +307,9 @@ def external_forces(plan: OdsPlan) -> ExternalForces:
     """The force sources of an ODS plan: held contact wrench, scripted pushes the ODS applies, contact packets,
     the chasers' thrusters (if the plan has any: bind the engine's state with `bind_state`)."""
     n = len(plan.satellites)
-    held = HeldContactWrench(WrenchInput(n, plan.wrench_timeout_s, plan.force_scale, plan.torque_scale))
+    shapers = [PairShaper(i, j, plan.satellites[i].spec.mass_kg, plan.satellites[j].spec.mass_kg, plan.shaping)
+               for i, j in plan.shaped_pairs] if plan.shaping is not None else []
+    held = HeldContactWrench(WrenchInput(n, plan.wrench_timeout_s, plan.force_scale, plan.torque_scale), shapers)
     packets = ContactPacketSource(ContactPackets(n, plan.force_scale, plan.torque_scale), n)
     sources: list[ForceSource] = [held, ScriptedPushes(plan.direct_pushes), packets]
     thrusters = ThrusterSource(plan) if plan.chasers else None

@@ -662,6 +662,14 @@ class OdsNode(Node):
         details["contact_packet_timeouts"] = self.packet_timeouts
         details["contact_wait_s"] = round(self.contact_wait_s, 6)
         details["contact_packets_late"] = self.packets.late
+        for sh in self.forces.held.shapers:  # measured contacts shaped to the scenario's restitution
+            pair = f"{self.engine.ids[sh.i]}_{self.engine.ids[sh.j]}"
+            details[f"shaped_contacts_{pair}"] = sh.contacts
+            details[f"shaped_cut_{pair}"] = sh.cut
+            if sh.shortfalls:
+                details[f"shaped_shortfalls_{pair}"] = sh.shortfalls
+            if sh.last_restitution is not None:
+                details[f"shaped_restitution_{pair}"] = round(sh.last_restitution, 4)
         details["estop"] = self.estop_engaged
         details["estop_freeze_lag_s"] = round(self.estop_freeze_lag_s, 6)
         details["reconvergences"] = self.reconvergences
