@@ -176,6 +176,8 @@ class OdsNode(Node):
         self._applied_t = np.zeros((n, 3))
         self._stale = np.zeros(n, bool)
         self._wrench_stamp: list[Time | None] = [None] * n
+        #: per satellite: (bus time, sensor, fault) of the newest faulty reading — named in a pause for late packets
+        self._last_fault: list[tuple[int, str, str] | None] = [None] * n
         self._in_contact = [False] * n
         self._wait_since_ns: int | None = None
         self.contact_wait_s = 0.0  # scenario-clock standstill waiting for contact packets [s]
@@ -446,6 +448,8 @@ class OdsNode(Node):
                 w = msg.wrench
                 if msg.source_stamp is not None and not msg.faulty:
                     self._wrench_stamp[i] = msg.source_stamp
+                if msg.faulty:
+                    self._last_fault[i] = (rec.recv_ns, msg.sensor_id, msg.fault or "faulty")
                 f, t = w.force, w.torque
                 fa, ta = np.array((f.x, f.y, f.z)), np.array((t.x, t.y, t.z))
                 # whether a contact is in progress is known from the running scenario only: while it stands
@@ -527,8 +531,12 @@ class OdsNode(Node):
             return True
         self.packet_timeouts += 1
         late = [self.engine.ids[i] for i in waiting]
+        # a sensor that sent faulty readings while the ODS waited is why: say what it reported
+        faults = [f"sensor {f[1]} of {self.engine.ids[i]} reports {f[2]!r}" for i in waiting
+                  if (f := self._last_fault[i]) is not None and f[0] >= self._wait_since_ns]
         self._wait_since_ns = None
-        self._pause(f"contact packets late for {', '.join(late)} (waited {PACKET_WAIT_S:g} s)")
+        self._pause(f"contact packets late for {', '.join(late)} (waited {PACKET_WAIT_S:g} s)"
+                    + (f": {'; '.join(faults)}" if faults else ""))
         return True
 
     def _publish(self, now_ns: int) -> None:

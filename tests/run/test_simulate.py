@@ -255,6 +255,29 @@ def test_a_sensor_stall_in_contact_stops_the_scenario_clock_not_the_physics() ->
     assert lag == pytest.approx(0.3, abs=0.004)
 
 
+def test_a_lasting_sensor_fault_in_contact_pauses_naming_the_fault() -> None:
+    """robot_2's controller silent from 8 ms into the contact on: its sensor has no robot state to compensate
+    gravity with and sends faulty readings (no contact packets). The ODS waits for sat2's packets, then pauses, and
+    the reason names what the sensor reported, not only that packets were late."""
+    from services.ods.node import PACKET_WAIT_S
+
+    sim = Simulation.of("collision", keep_messages=True)
+    node = sim.controllers["robot_2"]
+    lo = 2.502 + 0.008  # seconds after the start: 8 ms into the contact (the unstalled run's first force at 2.502)
+
+    def tick(now_ns: int, orig=node.tick) -> None:  # type: ignore[no-untyped-def]
+        started = sim.started_at_ns
+        if started is not None and (now_ns - started) * 1e-9 >= lo:
+            return
+        orig(now_ns)
+    node.tick = tick  # type: ignore[method-assign]
+    sim.run(lo + PACKET_WAIT_S + 0.6)
+    sim.close()
+    assert sim.ods.run_state == "paused", sim.ods.run_state
+    assert "contact packets late for sat2" in sim.ods.pause_reason, sim.ods.pause_reason
+    assert "sensor ft_2 of sat2 reports 'no robot state'" in sim.ods.pause_reason, sim.ods.pause_reason
+
+
 def test_a_long_sensor_stall_in_contact_pauses_the_scenario() -> None:
     """Silent sensors for longer than the ODS waits (PACKET_WAIT_S): the scenario pauses with the reason; the
     satellites never move faster than they approached (nothing thrown apart)."""
