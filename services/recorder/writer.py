@@ -58,8 +58,13 @@ RECORDING_METADATA = "orbitemu.recording"
 SIMULATE_METRICS_METADATA = "orbitemu.simulate_metrics"
 #: Static transforms are repeated this often [s of log time] so a seek in Foxglove always finds them.
 STATIC_TF_PERIOD_S = 1.0
-#: Estimated framing overhead of one message record inside a chunk [bytes] (opcode, length, ids, times).
-_MESSAGE_OVERHEAD_B = 31
+#: Estimated framing overhead of one message record inside a chunk [bytes] (opcode, length, ids, times), plus
+#: its entry in the chunk's message index written after it (log time and offset, 16 bytes).
+_MESSAGE_OVERHEAD_B = 31 + 16
+#: Framing of a schema record (opcode, length, id, name/encoding/data lengths, "jsonschema") and of a channel
+#: record (opcode, length, ids, topic/encoding lengths, "json", metadata map length) [bytes].
+_SCHEMA_OVERHEAD_B = 37
+_CHANNEL_OVERHEAD_B = 27
 #: Chunks are never closed by the mcap library itself: we close them by size and age (and flush after).
 _NEVER = 1 << 62
 
@@ -360,11 +365,17 @@ class RecordingWriter:
             return cid
         sid = self._schemas.get(typ)
         if sid is None:
-            sid = 0 if typ is None else self._writer.register_schema(
-                name=codec.schema_name(typ), encoding="jsonschema", data=codec.json_schema_bytes(typ))
+            if typ is None:
+                sid = 0
+            else:
+                name, data = codec.schema_name(typ), codec.json_schema_bytes(typ)
+                sid = self._writer.register_schema(name=name, encoding="jsonschema", data=data)
+                # the schema record goes into the open chunk: it counts towards the chunk and the part size
+                self._chunk_bytes += len(name) + len(data) + _SCHEMA_OVERHEAD_B
             self._schemas[typ] = sid
         meta = {"orbitemu.type": typ.__name__} if typ is not None else {}
         cid = self._writer.register_channel(topic=key, message_encoding="json", schema_id=sid, metadata=meta)
+        self._chunk_bytes += len(key) + sum(len(k) + len(v) + 8 for k, v in meta.items()) + _CHANNEL_OVERHEAD_B
         self._channels[key] = cid
         return cid
 

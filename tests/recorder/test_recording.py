@@ -185,9 +185,6 @@ def test_refuses_to_overwrite(tmp_path: Path) -> None:
     assert path.read_bytes() != before
 
 
-@pytest.mark.unverified(reason=(
-    "merged tree: the split-by-size assertion fails since the recorder's 0.08 s chunks"
-    " and bounded drains"))
 def test_split_by_duration_and_size(tmp_path: Path) -> None:
     """Truth: parts run.mcap, run.001.mcap… each open alone with the standard reader (schemas repeated), and
     reading the recording joins them back to every message written."""
@@ -206,11 +203,20 @@ def test_split_by_duration_and_size(tmp_path: Path) -> None:
     rec = load_recording(path)
     assert len(rec.channels["emu/sat/sat1/state"]) == 300
     size_path = tmp_path / "big.mcap"
-    _write(size_path, 300, split_bytes=100_000, compression="none")  # ~0.9 MB of messages
+    written = _write(size_path, 300, split_bytes=100_000, compression="none")  # ~0.9 MB of messages
     size_parts = recording_parts(size_path)
     assert len(size_parts) >= 8
-    # a part ends before the message that would cross the limit; the summary (schemas repeated) comes on top
-    assert all(p.stat().st_size < 100_000 + 40_000 for p in size_parts)
+    # a part's data section (everything before the summary, which repeats schemas and indexes) ends at the message
+    # that crossed the limit: the limit plus at most the largest message record and the open chunk's framing. Where
+    # the data section ends is the footer's `summary_start` (the mcap spec: the footer record, opcode 0x02, then
+    # summary_start u64, summary_offset_start u64, summary_crc u32, then the 8-byte magic).
+    largest = max(len(codec.encode(msg)) for _, msg, _ in written) + 47
+    for p in size_parts:
+        b = p.read_bytes()
+        footer = b[-8 - 29:-8]
+        assert b[-8:] == b"\x89MCAP0\r\n" and footer[0] == 0x02
+        summary_start = int.from_bytes(footer[9:17], "little")
+        assert summary_start <= 100_000 + largest + 200, (p.name, summary_start)
     assert len(load_recording(size_path).channels["emu/robot/robot_1/state"]) == 300
 
 
