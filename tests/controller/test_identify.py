@@ -40,16 +40,20 @@ def test_excitation_is_small_and_within_limits() -> None:
         idm.ExcitationParams(tcp_mm=50.0)
 
 
-@pytest.mark.unverified(reason=(
-    "merged tree: the UR backend's stale-data protective stop fires at sample 0 against"
-    " the in-process fake"))
 def test_identify_through_ur_rtde_on_the_fake() -> None:
-    """servoJ with the lab's lookahead/gain, paced by initPeriod/waitPeriod, one per period; a₁ = one period."""
-    ctrl = fake_rtde.FakeUrController(q=list(Q_REGULAR))
+    """servoJ with the lab's lookahead/gain, paced by initPeriod/waitPeriod, one per period; a fake whose set-points
+    are reached at once gives a₁ = one period exactly (the joints read before each send are the previous set-point).
+
+    The in-process fake's robot time advances only when a test advances it, not with the wall clock as a real
+    controller's data stream does; the backend judges a stuck stream
+    (`stale_data`) on the clock it is given, so it gets the robot's: on the wall clock any pause of the test
+    process longer than `stale_after_s` (20 ms, e.g. the excitation being computed) read as a stuck stream."""
+    ctrl = fake_rtde.FakeUrController(q=list(Q_REGULAR), dynamics=False)  # set-points reached at once
     fake_rtde.CONTROLLERS["ur-id"] = ctrl
     try:
         robot = UrRtdeRobot(UrRtdeParams(host="ur-id", lookahead_time_s=0.05, gain=500.0, pace_with_robot=True),
-                            fake_rtde.RTDEControlInterface, fake_rtde.RTDEReceiveInterface)
+                            fake_rtde.RTDEControlInterface, fake_rtde.RTDEReceiveInterface,
+                            clock=lambda: ctrl.time_s)
         p = idm.ExcitationParams(duration_s=2.0, ramp_s=0.5)
         ident = idm.identify(robot, MODEL, p)
         robot.close()
