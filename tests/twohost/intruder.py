@@ -2,7 +2,8 @@
 it was refused (queries: no reply; puts: sent — the receivers' Zenoh logs name the refusal).
 
     python -m tests.twohost.intruder nocert --address HOST --port PORT --ca CA.crt
-    python -m tests.twohost.intruder act --zenoh-config F --tls-certificate C --tls-key K --listen EP ACTION...
+    python -m tests.twohost.intruder act --zenoh-config F --tls-certificate C --tls-key K --listen EP \
+        [--peers N] ACTION...
 
 ACTION: estop-release, gains, start, sat-state, target.
 """
@@ -97,13 +98,14 @@ def _displaced(base: SatelliteState) -> SatelliteState:
                                              orientation=base.pose.orientation))
 
 
-def act(opts: ZenohOptions, actions: list[str]) -> int:
-    """A valid lab certificate of a non-operator identity tries what only operators (or the ODS) may do."""
+def act(opts: ZenohOptions, actions: list[str], peers: int = 6) -> int:
+    """A valid lab certificate of a non-operator identity tries what only operators (or the ODS) may do, once it
+    sees the ODS's states and `peers` peers (or after 10 s)."""
     latest: dict[str, bytes] = {}
     with zenoh.open(make_config(opts)) as s:
         s.declare_subscriber(K.sat_state("sat1"), lambda x: latest.__setitem__("sat1", x.payload.to_bytes()))
         deadline = time.monotonic() + 10
-        while time.monotonic() < deadline and ("sat1" not in latest or len(list(s.info.peers_zid())) < 6):
+        while time.monotonic() < deadline and ("sat1" not in latest or len(list(s.info.peers_zid())) < peers):
             time.sleep(0.05)
         say(f"connected to {len(list(s.info.peers_zid()))} peers")
         now = lambda: Time.from_ns(time.time_ns())  # noqa: E731
@@ -142,6 +144,7 @@ def main() -> int:
     a.add_argument("--tls-certificate", required=True)
     a.add_argument("--tls-key", required=True)
     a.add_argument("--listen", required=True)
+    a.add_argument("--peers", type=int, default=6, help="wait (up to 10 s) until connected to this many peers")
     a.add_argument("actions", nargs="+")
     args = p.parse_args()
     if args.what == "nocert":
@@ -149,7 +152,7 @@ def main() -> int:
     # an intruder keeps no access control of its own
     opts = ZenohOptions(listen=(args.listen,), config_file=args.zenoh_config, tls_certificate=args.tls_certificate,
                         tls_private_key=args.tls_key, extra={"access_control/enabled": "false"})
-    return act(opts, args.actions)
+    return act(opts, args.actions, args.peers)
 
 
 if __name__ == "__main__":

@@ -76,8 +76,9 @@ class Lab:
     def ns(self, machine: str) -> str:
         return self.hosts.sim if machine == "simulator" else self.hosts.ctl
 
-    def start_unit(self, machine: str, instance_unit: str, trace: bool = False) -> None:
-        """Start one unit's process in its machine's namespace: its ExecStart, Environment, WorkingDirectory."""
+    def start_unit(self, machine: str, instance_unit: str, trace: bool = False, realtime: bool | None = None) -> None:
+        """Start one unit's process in its machine's namespace: its ExecStart, Environment, WorkingDirectory (and
+        its scheduling if `realtime`, default the lab's)."""
         name, _, rest = instance_unit.partition("@")
         inst = rest.removesuffix(".service")
         unit = self.prefix / UNIT_DIR / (f"{name}@.service" if rest else instance_unit)
@@ -87,15 +88,16 @@ class Lab:
         cwd = working_directory(unit, inst) or str(self.logs)
         # the unit's scheduling (SCHED_FIFO priority, nice) as systemd applies it before exec, if asked: on a
         # shared 2-core machine real-time services starve the test's own observer and everyone else's work
-        argv = [*(scheduling_prefix(unit, inst) if self.realtime else []), *exec_start(unit, inst)]
+        rt = self.realtime if realtime is None else realtime
+        argv = [*(scheduling_prefix(unit, inst) if rt else []), *exec_start(unit, inst)]
         self.spawn(instance_unit, self.hosts.run_in(self.ns(machine), argv), env, cwd)
 
-    def restart(self, machine: str, instance_unit: str, trace: bool = False) -> None:
+    def restart(self, machine: str, instance_unit: str, trace: bool = False, realtime: bool | None = None) -> None:
         """What systemd's restart does: SIGTERM, wait, start again (the log goes on in the same file)."""
         p = self.procs[instance_unit]
         os.killpg(p.pid, signal.SIGTERM)
         assert p.wait(20) == 0, self.log(instance_unit)[-1500:]
-        self.start_unit(machine, instance_unit, trace=trace)
+        self.start_unit(machine, instance_unit, trace=trace, realtime=realtime)
 
     def wait_alive(self, obs: Observed, services: list[str], timeout_s: float = 120) -> None:
         """Every service's liveliness token seen by the observer (and every process still running)."""
@@ -173,13 +175,21 @@ def joints(obs: Observed, robot: str, since_ns: int) -> np.ndarray:
     return np.array([r["q"] for r in obs.of(K.robot_state(robot), since_ns)])
 
 
-def recorded(path: Path) -> list[tuple[str, msgspec.Struct, int]]:
-    """The recording as (key, typed message, log time) triples."""
+def recorded(path: Path, malformed: list[tuple[str, int]] | None = None) -> list[tuple[str, msgspec.Struct, int]]:
+    """The recording as (key, typed message, log time) triples. The recorder keeps a sample that does not decode
+    as evidence (and counts it): with a `malformed` list such samples go there as (key, log time) and are left
+    out; without one they raise."""
     out = []
     for log_ns, key, payload, _ in raw_messages(path):
         typ = K.message_type(key)
-        if typ is not None:
+        if typ is None:
+            continue
+        try:
             out.append((key, codec.decode(payload, typ), log_ns))
+        except (msgspec.DecodeError, msgspec.ValidationError):
+            if malformed is None:
+                raise
+            malformed.append((key, log_ns))
     return out
 
 
