@@ -11,8 +11,11 @@ mutual TLS between all processes and Zenoh access control in every one.
   computer runs, opt-in on top (ORBITEMU_TWO_HOST_PER_NODE=1) because it overloads 2 cores (PER_NODE_REASON);
   an observer on the control host (identity `observer`, subscribe-only) sees that side live;
 - intruders, before the run: no certificate → no connection; a valid certificate of a non-operator identity
-  (the sensor ft_1's) → cannot start the scenario, change gains, release an e-stop, or publish a satellite
-  state or target that a robot follows (the joints do not move); each refusal is a log line;
+  (the sensor ft_1's, from the lab's cert dir) → cannot start the scenario, change gains, release an e-stop, or
+  publish a satellite state or target that a robot follows (the joints do not move); each refusal is a log line:
+  the intruder's own for each unanswered query, Zenoh's access-control trace in the process that receives its
+  sat-state and e-stop puts and robot_1's gains query (the control host, or controller robot_1 per node);
+- that process is restarted (without the trace): it comes back holding and its robots settle;
 - the collision scenario runs; mid-run the link is cut for 1 s: both controllers hold within 0.5 s, the ODS
   pauses, nothing crashes; after the link returns the run stays paused until the operator resumes;
 - the recording on the simulator host holds every key of both hosts, shows the gap and loses nothing else,
@@ -86,8 +89,9 @@ ROBOTS = ("robot_1", "robot_2")
 REALTIME = {"orbitemu-recorder.service", "orbitemu-ods.service"}
 #: Progress bound of a running scenario: fail when its scenario time stands still this long [s, wall clock]. The
 #: contact is in lockstep between the two hosts (the ODS waits for every interval's packet from the control host,
-#: docs/ftsensor.md), so on a 2-core machine scenario time runs ~15x slower than the wall clock (measured: 4.15 s
-#: of scenario time in 63 s): progress, not a fixed time, is what the waits below bound.
+#: docs/ftsensor.md), so on a 2-core machine scenario time runs 7-15x slower than the wall clock (measured: 4.5 s of
+#: scenario time in 28-32 s with the ODS at its FIFO priority, 4.15 s in 63 s without): progress, not a fixed time,
+#: is what the waits below bound.
 STALL_S = 10.0
 
 
@@ -371,8 +375,8 @@ def compare_with_simulate(run: Path) -> dict[str, object]:
         # the live maximum of test_live_up (10 mm while tracking); the RMS within 2 mm of simulate's (the live
         # tolerance) plus the lead of the controllers' extrapolation: they extrapolate a target by its age with the
         # satellite's velocity, as if scenario time ran with the wall clock, while in lockstep over two hosts on
-        # 2 cores it runs ~15x slower (STALL_S): 0.04 m/s x 0.05 s (the p95 age measured) = 2 mm more. Measured:
-        # 2.7 mm RMS, 7.4 mm max live, 0.24 mm RMS in simulate.
+        # 2 cores it runs 7-15x slower (STALL_S): 0.04 m/s x 0.05 s (the p95 age measured) = 2 mm more. Measured:
+        # 2.0-2.7 mm RMS, 3.7-7.4 mm max live; 0.24 mm RMS, 1.6 mm max in simulate.
         assert lt.position_tracking_m.max <= 0.010, (s, lt)
         assert lt.position_tracking_m.rms <= st_.position_tracking_m.rms + 0.002 + 0.002, (s, lt, st_)
         live_states = [(t, m) for k, m, t in msgs if k == K.sat_state(s) and m.run_state == "running"]  # type: ignore[attr-defined]
