@@ -51,12 +51,16 @@ OPT_IN = os.environ.get("ORBITEMU_TWO_HOST") == "1"
 REASON = namespaces_unavailable() if OPT_IN else (
     "the two-host test is opt-in: ORBITEMU_TWO_HOST=1 (root; needs a machine not saturated by other work)")
 pytestmark = [pytest.mark.live, pytest.mark.skipif(bool(REASON), reason=REASON or "-")]
-#: The per-node control computer on top: seven 500 Hz service processes and an observer on 2 cores overload them
-#: (measured on a quiet 2-core machine: max lateness 0.25-1.8 s per process, 25 000-77 000 deadline misses each;
-#: the ODS then rightly pauses, "contact packets late for sat2 (waited 1.5 s)", at scenario time 0.13 s).
+#: The per-node control computer on top: seven 500 Hz service processes and an observer overload 2 cores. Measured on
+#: a 2-core machine: all at normal scheduling, max lateness 0.25-1.8 s per process, 25 000-77 000 deadline misses
+#: each, and the ODS rightly paused ("contact packets late for sat2 (waited 1.5 s)") at scenario time 0.13 s; with
+#: the ODS and the recorder at their FIFO priorities (REALTIME) the run completes (restitution 0.188 vs 0.190, no
+#: sample lost, tracking 2.9 mm RMS), 24x slower than the wall clock, but the four control processes stall for up
+#: to 0.86-0.91 s (max lateness 0.29-0.64 s, 79 000-93 000 misses each): the cut is not the only gap.
 PER_NODE = os.environ.get("ORBITEMU_TWO_HOST_PER_NODE") == "1"
 PER_NODE_REASON = ("the per-node control computer (four 500 Hz processes) overloads a 2-core machine beside the "
-                   "simulator's (max lateness up to 1.8 s, the ODS pauses on late contact packets); opt-in on a "
+                   "simulator's: its processes stall up to 0.9 s (max lateness 0.3-0.6 s, 80 000-93 000 deadline "
+                   "misses each), as long as the 1 s link cut the recording must show as its only gap; opt-in on a "
                    "machine with more cores: ORBITEMU_TWO_HOST_PER_NODE=1")
 
 SERVICES = ["ods/ods", "recorder/recorder", "dashboard/dashboard", "controller/robot_1", "controller/robot_2",
@@ -329,9 +333,10 @@ def check_recording(run: Path, obs: Observed, ph: dict[str, int], loop_stall_s: 
         assert g1 - g0 >= 0.9e9 and g0 >= ph["down"] - 0.1e9 and g1 <= ph["back"] + 0.5e9, (
             key, (g0 - ph["down"]) / 1e9, (g1 - ph["up"]) / 1e9)
         # the cut is the only gap: any other is a stall of the publishing loop itself, no longer than its own worst
-        # lateness and the late ticks before it (measured on 2 cores: 0.17-0.20 s for 0.135 s of lateness, with no
-        # sample of it seen by the observer either); 0.37 s, with samples the observer had, only while the recorder
-        # starved and lost them (see REALTIME) — the loss check below catches that whatever the gap
+        # lateness and the late ticks before it (measured in one process on 2 cores: 0.06-0.22 s next gap for
+        # 0.06-0.21 s of lateness, no sample of it seen by the observer either; per node the stalls outgrow the
+        # reported lateness, PER_NODE); 0.37 s, with samples the observer had, only while the recorder starved and
+        # lost them (see REALTIME) — the loss check below catches that whatever the gap
         assert np.sort(gaps)[-2] < max(0.1, loop_stall_s + 0.1) * 1e9, (key, np.sort(gaps)[-3:] / 1e9, loop_stall_s)
         seen = {x["ts"] for x in obs.of(key)}
         lost = {t for t in seen if ph["start"] <= t <= ph["end"] - 1e9 and not g0 < t < g1} - set(stamps.tolist())
