@@ -328,21 +328,31 @@ def check_recording(run: Path, obs: Observed, ph: dict[str, int], loop_stall_s: 
         stamps = np.array(sorted(m.timestamp.to_ns() for k, m, _ in msgs  # type: ignore[attr-defined]
                                  if k == key and ph["start"] <= m.timestamp.to_ns() <= ph["end"]))  # type: ignore[attr-defined]
         gaps = np.diff(stamps)
-        i = int(np.argmax(gaps))
+        # the gaps at the cut: those that overlap it (the link down, then the sessions re-established)
+        at_cut = (stamps[1:] >= ph["down"]) & (stamps[:-1] <= ph["back"]) & (gaps > 0.05e9)
+        i = int(np.argmax(np.where(at_cut, gaps, -1)))
         g0, g1 = int(stamps[i]), int(stamps[i + 1])
-        assert g1 - g0 >= 0.9e9 and g0 >= ph["down"] - 0.1e9 and g1 <= ph["back"] + 0.5e9, (
-            key, (g0 - ph["down"]) / 1e9, (g1 - ph["up"]) / 1e9)
+        # the gap lies at the cut; it is the cut's 1 s or less: measured 0.97-1.25 s, and 0.81 s once, when the
+        # TCP connection outlived the cut (1 s cut, 1 s lease) and what the sender's queue still held (0.1 s of
+        # the last 0.2 s before the link's return) was delivered late; never under half the cut
+        assert at_cut.any() and g1 - g0 >= 0.5e9 and g0 >= ph["down"] - 0.1e9 and g1 <= ph["back"] + 0.5e9, (
+            key, (g1 - g0) / 1e9, (g0 - ph["down"]) / 1e9, (g1 - ph["up"]) / 1e9)
         # the cut is the only gap: any other is a stall of the publishing loop itself, no longer than its own worst
         # lateness and the late ticks before it (measured in one process on 2 cores: 0.06-0.22 s next gap for
         # 0.06-0.21 s of lateness, no sample of it seen by the observer either; per node the stalls outgrow the
         # reported lateness, PER_NODE); 0.37 s, with samples the observer had, only while the recorder starved and
         # lost them (see REALTIME) — the loss check below catches that whatever the gap
-        assert np.sort(gaps)[-2] < max(0.1, loop_stall_s + 0.1) * 1e9, (key, np.sort(gaps)[-3:] / 1e9, loop_stall_s)
+        other = gaps[~at_cut]
+        next_gap = float(other.max()) if other.size else 0.0
+        assert next_gap < max(0.1, loop_stall_s + 0.1) * 1e9, (key, np.sort(other)[-3:] / 1e9, loop_stall_s)
+        # nothing lost: every sample the observer saw is recorded, but those of the cut (the link down, then the
+        # sessions re-established: sent while no link carried them)
         seen = {x["ts"] for x in obs.of(key)}
-        lost = {t for t in seen if ph["start"] <= t <= ph["end"] - 1e9 and not g0 < t < g1} - set(stamps.tolist())
+        lost = {t for t in seen if ph["start"] <= t <= ph["end"] - 1e9 and not ph["down"] <= t <= ph["back"]
+                and not g0 < t < g1} - set(stamps.tolist())
         assert not lost, (key, len(lost), sorted(lost)[:5])
         out[f"gap_s[{key}]"] = round((g1 - g0) / 1e9, 3)
-        out[f"next_gap_s[{key}]"] = round(float(np.sort(gaps)[-2]) / 1e9, 3)
+        out[f"next_gap_s[{key}]"] = round(next_gap / 1e9, 3)
     # the simulator host's own stream: nothing lost that the observer saw (outside the cut), and recorded through
     # the cut with no gap beyond the ODS loop's own stalls, which the observer sees too (0.3-0.5 s measured on
     # 2 cores: the ODS at normal scheduling; not the link)
