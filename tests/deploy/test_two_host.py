@@ -251,12 +251,10 @@ def test_two_hosts_mutual_tls_access_control_link_cut(tmp_path: Path, control: s
         wait_until(lambda: sims <= obs.poll().alive and obs.of(K.sat_state("sat1"), t_up), 30,
                    "the simulator host back")
         t_back = time.time_ns()
-        # the ODS paused: at the lease's expiry (1 s, "lost ...") or at the latest when the contact packets it
-        # waits for are PACKET_WAIT_S late (its own stamps, wall clock of the simulator host)
+        # the ODS paused (when: from the recording on its own host, below; the observer sees nothing of the cut)
         wait_until(lambda: any(x["run"] == "paused" for x in obs.of(K.sat_state("sat1"), t_down)), 10,
                    "the ODS paused after the cut")
         first_paused = next(x for x in obs.of(K.sat_state("sat1"), t_down) if x["run"] == "paused")
-        assert first_paused["ts"] - t_down <= (PACKET_WAIT_S + 0.5) * 1e9, (first_paused["ts"] - t_down) / 1e9
         # and stays paused with the link back: 200 states (≥ 2 s at the observer's 100 Hz) after the return
         wait_until(lambda: len(obs.of(K.sat_state("sat1"), t_back)) > 200, 30, "states after the return")
         after = [x for x in obs.of(K.sat_state("sat1"), t_down) if x["ts"] >= first_paused["ts"]]
@@ -290,7 +288,7 @@ def test_two_hosts_mutual_tls_access_control_link_cut(tmp_path: Path, control: s
     # the control host's loops' own worst lateness (their `stopped` log lines): how long they stalled themselves
     stall_s = max(float(m) for n in specs["control"].instances
                   for m in re.findall(r"msg=stopped .*max_lateness_ms=([0-9.]+)", lab.log(n))) / 1e3
-    numbers = {"hold_after_cut_s": held_after, "pause_after_cut_s": (first_paused["ts"] - t_down) / 1e9,
+    numbers = {"hold_after_cut_s": held_after,
                "control_loop_max_lateness_s": stall_s,
                **check_recording(runs[0], obs, ph, stall_s), **compare_with_simulate(runs[0])}
     (logs / "numbers.json").write_text(json.dumps(numbers, indent=1))
@@ -322,7 +320,12 @@ def check_recording(run: Path, obs: Observed, ph: dict[str, int], loop_stall_s: 
     assert paused, "the ODS never paused"
     first_pause = paused[0][0]
     assert all(m.run_state == "paused" for t, m in sat1 if first_pause <= t < ph["resume"]), "resumed on its own"  # type: ignore[attr-defined]
-    out: dict[str, object] = {"malformed_at_cut": len(malformed)}
+    # when: at the lease's expiry (1 s, "lost ...") or when the contact packets it waits for are PACKET_WAIT_S
+    # late, counted from the last packet that reached it — which can be up to 0.6 s after the cut began (measured:
+    # samples queued in the loaded control host's Zenoh and TCP buffers); its own stamp, on the simulator host
+    pause_s = (paused[0][1].timestamp.to_ns() - ph["down"]) / 1e9  # type: ignore[attr-defined]
+    assert 0 < pause_s <= PACKET_WAIT_S + 0.6 + 0.5, pause_s
+    out: dict[str, object] = {"malformed_at_cut": len(malformed), "pause_after_cut_s": round(pause_s, 3)}
     # the control host's streams: one gap around the cut, nothing lost outside it
     for key in (K.robot_state("robot_1"), K.ft_raw("ft_2"), K.sat_wrench("sat1")):
         stamps = np.array(sorted(m.timestamp.to_ns() for k, m, _ in msgs  # type: ignore[attr-defined]
