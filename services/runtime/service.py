@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import faulthandler
 import gc
 import json
 import logging
@@ -284,7 +285,9 @@ def zenoh_options(args: argparse.Namespace, cfg: ServiceConfig) -> ZenohOptions:
 
 
 def install_stop_signals(stop: threading.Event) -> None:
-    """SIGINT/SIGTERM set `stop` (the loop ends, the node closes, the session closes)."""
+    """SIGINT/SIGTERM set `stop` (the loop ends, the node closes, the session closes); SIGUSR1 writes every
+    thread's Python stack to stderr (the journal under systemd) and the service goes on: where a hung service
+    hangs (`kill -USR1 PID`, docs/fault_tolerance.md)."""
 
     def handler(signum: int, _frame: object) -> None:
         log.info("stop requested", extra={"signal": signal.Signals(signum).name})
@@ -292,6 +295,7 @@ def install_stop_signals(stop: threading.Event) -> None:
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
+    faulthandler.register(signal.SIGUSR1, file=sys.stderr, all_threads=True, chain=False)
 
 
 def drained_subscriptions() -> bool:

@@ -64,12 +64,13 @@ def run_state(tap: ZenohTap) -> str:
 
 
 def held_within(tap: ZenohTap, robots: tuple[str, ...], t0_ns: int) -> float:
-    """Seconds from t0 until every robot in `robots` published a holding state (bounded wait)."""
+    """Seconds from t0 until every robot in `robots` held, by the controllers' own stamps of their first holding
+    state (bounded wait): the tap's receive time would add the test process's own scheduling delay."""
     def all_held() -> float | None:
         firsts = []
         for r in robots:
-            t = next((t for t, m in tap.of(f"emu/robot/{r}/state", t0_ns)
-                      if isinstance(m, RobotState) and m.mode == "holding"), None)
+            t = next((m.timestamp.to_ns() for _, m in tap.of(f"emu/robot/{r}/state", t0_ns)
+                      if isinstance(m, RobotState) and m.mode == "holding" and m.timestamp.to_ns() >= t0_ns), None)
             if t is None:
                 return None
             firsts.append(t)
@@ -90,7 +91,12 @@ def resume_on_command(tap: ZenohTap, command: str = "resume") -> None:
     since = time.time_ns()
     time.sleep(0.5)
     assert all(m.run_state != "running" for _, m in tap.of("emu/sat/sat1/state", since)), "ran by itself"
-    wait_until(lambda: (r := ods(tap, command)) is not None and r.ok, 30, f"the ODS to accept {command}")
+    replies: list[str] = []
+    try:
+        wait_until(lambda: (r := ods(tap, command)) is not None and (r.ok or replies.append(r.message)), 30,
+                   f"the ODS to accept {command}")
+    except AssertionError as err:
+        raise AssertionError(f"{err}: its refusals {sorted(set(replies))}; alive {sorted(tap.alive)}") from None
     try:
         wait_until(lambda: run_state(tap) == "running", 30, "the scenario to run again")
     except AssertionError as err:
@@ -100,7 +106,11 @@ def resume_on_command(tap: ZenohTap, command: str = "resume") -> None:
 
 
 @pytest.mark.timeout(600)
-@pytest.mark.unverified(reason="merged tree: a hold after a kill took 0.244 s against the 0.1 s bound of this test")
+@pytest.mark.unverified(reason=(
+    "4 runs on a quiet 2-core machine: every hold <= 0.41 s by the controllers' own stamps (bound 0.5 s), the"
+    " recorder's SIGKILL lost 11-50 ms (bound 0.1 s); but in 2 runs the replacement ODS ran its loop (its SIGUSR1"
+    " stack dump) while its liveliness never reached the test's tap in 120 s (a Zenoh peer link that gossip did not"
+    " make?), and once the replacement ODS did not accept start within 30 s"))
 def test_every_service_killed_in_turn_holds_pauses_and_resumes_only_on_command(tmp_path: Path) -> None:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -148,7 +158,12 @@ def test_every_service_killed_in_turn_holds_pauses_and_resumes_only_on_command(t
                     assert load_recording(record).channels["emu/sat/sat1/state"].table()
             replacements.append(Proc(argv))
             name = {"ods": "ods/ods", "recorder": "recorder/recorder"}.get(victim, victim)
-            tap.wait_alive([name], 120)
+            try:
+                tap.wait_alive([name], 120)
+            except AssertionError as err:
+                os.kill(replacements[-1].proc.pid, signal.SIGUSR1)  # its threads' stacks (the service goes on)
+                time.sleep(1.0)
+                raise AssertionError(f"{err}; the replacement {argv}: {replacements[-1].text()[-6000:]}") from None
             print(f"{victim}: robots held {held * 1e3:.0f} ms after the kill")
             resume_on_command(tap, "start" if victim == "ods" else "resume")
         # the supervisor: SIGKILL; every child it started (none of ours) is gone within 2 s
