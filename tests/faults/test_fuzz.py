@@ -106,10 +106,14 @@ def timing_mutations(tap: object, keys_: list[str]) -> list[Payload]:
     return out
 
 
-@pytest.mark.unverified(reason=(
-    "merged tree: a reply from emu/plan/controller/robot_2 did not come within 60 s"
-    " during the fuzz run"))
-def test_fuzz_live_up_no_crash_no_motion_every_rejection_counted() -> None:
+@pytest.mark.parametrize("mode", [
+    # one process per node (the lab's deployment): isolation between the services under hostile input
+    pytest.param("per-node", marks=pytest.mark.unverified(reason=(
+        "merged tree: a reply from emu/plan/controller/robot_2 did not come within 60 s during the fuzz run"))),
+    # the demo's configuration: the nodes in one `orbitemu host` process must each refuse and count alike
+    "one-process",
+])
+def test_fuzz_live_up_no_crash_no_motion_every_rejection_counted(mode: str) -> None:
     keys = Keys()
     streams, queries = registry_keys(keys)
     stream_corpus, accepted_s = corpus(streams, PER_KEY)
@@ -120,7 +124,7 @@ def test_fuzz_live_up_no_crash_no_motion_every_rejection_counted() -> None:
     assert {p.key for p in stream_corpus} == {k for k, _ in streams}
     assert {p.key for p in query_corpus} == {k for k, _ in queries}
     t_start = time.monotonic()
-    with running_up("collision") as (up, tap, _ep):
+    with running_up("collision", *(["--one-process"] if mode == "one-process" else [])) as (up, tap, _ep):
         tap.wait_alive(SERVICES, 60)
         # peers do not forward for each other: our samples reach a process only over a direct link to it, so
         # first a probe on every key and queryable, until every decoder has counted it (the links are up)

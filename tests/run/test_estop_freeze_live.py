@@ -100,15 +100,21 @@ def scenario_time(tap: object) -> float:
 
 
 @pytest.mark.timeout(600)
-@pytest.mark.parametrize("kind", [pytest.param("estop", marks=pytest.mark.unverified(
-    reason="lockstep contact on every interval: kicks gone (restitution 0.2018 for 0.2), but one satellite's final"
-    " velocity 1.7 % off simulate (the other 0.06 %): a state lost in transport lets one sensor step a longer"
-    " packet than the other (bound 1 %)")), pytest.param("pause", marks=pytest.mark.unverified(
-    reason="lockstep contact on every interval: passed 3 of 4 live runs (restitution 0.2013-0.2018); the fourth gave"
-    " an asymmetric kick (sat1 +0.208, sat2 -0.078 m/s, e = 3.6): one satellite got an impulse the other did not,"
-    " cause not found yet"))])
+@pytest.mark.parametrize("kind, mode", [
+    # one process per node (the lab's deployment): on a 2-core machine the five 500 Hz processes overload it
+    pytest.param("estop", "per-node", marks=pytest.mark.unverified(
+        reason="lockstep contact on every interval: kicks gone (restitution 0.2018 for 0.2), but one satellite's"
+        " final velocity 1.7 % off simulate (the other 0.06 %): a state lost in transport lets one sensor step a"
+        " longer packet than the other (bound 1 %)")),
+    pytest.param("pause", "per-node", marks=pytest.mark.unverified(
+        reason="lockstep contact on every interval: passed 3 of 4 live runs (restitution 0.2013-0.2018); the fourth"
+        " gave an asymmetric kick (sat1 +0.208, sat2 -0.078 m/s, e = 3.6): one satellite got an impulse the other"
+        " did not, cause not found yet")),
+    # the demo's configuration: the nodes in one `orbitemu host` process, the e-stop and pause still over Zenoh
+    ("estop", "one-process"), ("pause", "one-process"),
+])
 def test_live_stop_in_contact_freezes_and_resumes_to_the_simulated_outcome(
-    kind: str, soft: tuple[str, dict[str, float]]
+    kind: str, mode: str, soft: tuple[str, dict[str, float]]
 ) -> None:
     """Frozen within one ODS tick of the command; nothing moves after the release; the resume re-converges the
     robots no faster than the limit, then runs on; final velocities and restitution = `simulate` within 1 %."""
@@ -116,7 +122,7 @@ def test_live_stop_in_contact_freezes_and_resumes_to_the_simulated_outcome(
     plan = load_plan(path)
     tick_s = 1.0 / plan.ods.loop_hz
     limit = min(cp.control.reconverge_speed_mps for cp in plan.controllers.values())
-    with running_up(path) as (up, tap, _ep):
+    with running_up(path, *(["--one-process"] if mode == "one-process" else [])) as (up, tap, _ep):
         tap.wait_alive(SERVICES)
         estop = tap.session.declare_publisher(tap.keys.estop, congestion_control=zenoh.CongestionControl.BLOCK)
 

@@ -82,11 +82,18 @@ def interpolated(states: list[tuple[int, SatelliteState]], t_scn: float) -> np.n
     return np.array([np.interp(t_scn, ts, ps[:, i]) for i in range(3)])
 
 
-@pytest.mark.unverified(reason=(
+@pytest.mark.parametrize("mode", [
+    # one process per node, as the lab's computers run them: on a 2-core machine these five 500 Hz processes
+    # overload it by themselves (held out below)
+    pytest.param("per-node", marks=pytest.mark.unverified(reason=(
     "with every contact interval in lockstep the physics checks pass; under normal scheduling on a 2-core machine"
     " the five per-node processes overload it (controllers 3.6 ms mean tick for a 2 ms period) and the tracking"
-    " maximum was 12.5 mm against the 10 mm bound (RMS 1.6 mm within its 2 mm)"))
-def test_collision_live_matches_physics_and_simulation() -> None:
+    " maximum was 12.5 mm against the 10 mm bound (RMS 1.6 mm within its 2 mm)"))),
+    # the demo's configuration: every node in one `orbitemu host` process (a period's sensor → ODS → controller
+    # chain runs back to back on one thread, so a starved machine slows the loop but cannot reorder a period)
+    "one-process",
+])
+def test_collision_live_matches_physics_and_simulation(mode: str) -> None:
     """Live collision: equal and opposite wrenches, velocities reverse as e implies, robots track within
     10 mm / 2 mm RMS; and the live trajectories agree with `simulate`:
 
@@ -96,7 +103,7 @@ def test_collision_live_matches_physics_and_simulation() -> None:
     per satellite), so positions 5 s after the impact agree within 0.002 m/s · 5 s + 5 mm contact-timing slack.
     """
     run_s = 8.0
-    with running_up("collision") as (up, tap, _ep):
+    with running_up("collision", *(["--one-process"] if mode == "one-process" else [])) as (up, tap, _ep):
         tap.wait_alive(COLLISION_SERVICES)
         assert_scheduling(up, fifo=False)  # up's default: normal scheduling
         reply = tap.start()
