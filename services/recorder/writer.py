@@ -64,7 +64,11 @@ _MESSAGE_OVERHEAD_B = 31 + 16
 #: Framing of a schema record (opcode, length, id, name/encoding/data lengths, "jsonschema") and of a channel
 #: record (opcode, length, ids, topic/encoding lengths, "json", metadata map length) [bytes].
 _SCHEMA_OVERHEAD_B = 37
-_CHANNEL_OVERHEAD_B = 27
+_CHANNEL_OVERHEAD_B = 33
+#: Framing of a chunk record (opcode, length, start/end time, uncompressed size and CRC, compression name, records
+#: length) and of one message-index record per channel in it (opcode, length, channel id, entries length) [bytes].
+_CHUNK_OVERHEAD_B = 1 + 8 + 8 + 8 + 8 + 4 + 4 + 4 + 8
+_INDEX_OVERHEAD_B = 1 + 8 + 2 + 4
 #: Chunks are never closed by the mcap library itself: we close them by size and age (and flush after).
 _NEVER = 1 << 62
 
@@ -328,6 +332,7 @@ class RecordingWriter:
         self._channels: dict[str, int] = {}
         self._chunk_bytes = 0
         self._chunk_t0: int | None = None
+        self._chunk_channels: set[int] = set()  # channels with a message in the open chunk (one index record each)
         self._part_t0: int | None = None
         self._next_static_ns: int | None = None
         self.parts.append(p)
@@ -397,6 +402,10 @@ class RecordingWriter:
             publish_time_ns = min(max(int(publish_time_ns), 0), MAX_MCAP_TIME_NS)
         if self._chunk_t0 is None:
             self._chunk_t0 = log_time_ns
+            self._chunk_bytes += _CHUNK_OVERHEAD_B
+        if cid not in self._chunk_channels:  # the chunk's message index gets a record for this channel
+            self._chunk_channels.add(cid)
+            self._chunk_bytes += _INDEX_OVERHEAD_B
         self._writer.add_message(channel_id=cid, log_time=log_time_ns, data=payload, publish_time=publish_time_ns)
         self._chunk_bytes += len(payload) + _MESSAGE_OVERHEAD_B
         self.message_count += 1
@@ -487,6 +496,7 @@ class RecordingWriter:
             self._syncer.request(self._file.fileno())
         self._chunk_bytes = 0
         self._chunk_t0 = None
+        self._chunk_channels.clear()
 
     def flush_if_due(self, now_ns: int) -> bool:
         """Close the open chunk if its first message is older than `max_chunk_age_s` at `now_ns` (log-time clock).

@@ -207,7 +207,9 @@ def test_split_by_duration_and_size(tmp_path: Path) -> None:
     size_parts = recording_parts(size_path)
     assert len(size_parts) >= 8
     # a part's data section (everything before the summary, which repeats schemas and indexes) ends at the message
-    # that crossed the limit: the limit plus at most the largest message record and the open chunk's framing. Where
+    # that crossed the limit: the limit plus at most the largest message record, the DataEnd record and what the
+    # writer's framing estimate misses (≤ 116 B beyond the crossing message measured over 42 part limits and
+    # lengths; 200 B allowed). Where
     # the data section ends is the footer's `summary_start` (the mcap spec: the footer record, opcode 0x02, then
     # summary_start u64, summary_offset_start u64, summary_crc u32, then the 8-byte magic).
     largest = max(len(codec.encode(msg)) for _, msg, _ in written) + 47
