@@ -64,9 +64,6 @@ def write_files(tmp: Path, host: str) -> Path:
     return path
 
 
-@pytest.mark.unverified(reason=(
-    "merged tree: the live UR push gave 0.30 of impulse/mass (659 faulty wrenches"
-    " rejected by the ODS)"))
 def test_live_ur_push_initial_pose_and_protective_stop(tmp_path, monkeypatch) -> None:
     """Live: (1) the satellite starts at the fake's TCP mapped into R (0.1 mm / 0.1 mrad); (2) a 0.2 N push of
     0.5 s on the fake's TCP (base x) changes the satellite's velocity along R_R_base·impulse (the impulse the fake
@@ -139,9 +136,17 @@ def test_live_ur_push_initial_pose_and_protective_stop(tmp_path, monkeypatch) ->
             assert not _ods(tap, "resume").ok
             fake.release()
             pub = tap.session.declare_publisher(tap.keys.estop)
-            pub.put(_encode(EStop(timestamp=Time.from_ns(time.time_ns()), engaged=False, source="test")))
-            wait_until(lambda: (m := tap.last(rs)) is not None and m.hold_reason == "paused", 10,
-                       "the controller to accept the release")
+
+            def released() -> bool:
+                """The release put again until the controller took it: a put from a just-declared publisher can
+                go out before the publisher knows the controller's subscription (a busy machine), and is lost."""
+                pub.put(_encode(EStop(timestamp=Time.from_ns(time.time_ns()), engaged=False, source="test")))
+                return (m := tap.last(rs)) is not None and m.hold_reason == "paused"
+
+            try:
+                wait_until(released, 10, "the controller to accept the release", poll_s=0.25)
+            except AssertionError as err:
+                raise AssertionError(f"{err}: robot {_robot_modes(tap)}, last state {tap.last(rs)}") from None
             assert _ods(tap, "resume").ok
             wait_until(lambda: (m := tap.last(rs)) is not None and m.mode == "tracking", 10, "tracking again")
             assert "RTDE interfaces from tests.fakes.fake_rtde" in up.text()
