@@ -77,6 +77,9 @@ class HeldContactWrench(ForceSource):
         self.force, self.torque = np.zeros((n, 3)), np.zeros((n, 3))
         self.shapers = list(shapers)
         self.state: EngineRows | None = None
+        #: satellite index -> the id it is latched to ("" while free): a docked pair's contact is internal to the
+        #: stack, never shaped (its preload would otherwise leave the pair "in contact" and its wrenches ignored)
+        self.docked: Callable[[int], str] = _free
         self._k = np.ones((n, 1))
 
     def sample(self, now_s: float) -> None:
@@ -107,6 +110,9 @@ class HeldContactWrench(ForceSource):
             i, j = sh.i, sh.j
             if not sh.engaged and not (np.count_nonzero(f[i]) and np.count_nonzero(f[j])):
                 continue  # nothing of this pair in flight and not both touching: the measured wrench as it is
+            if self.docked(i) or self.docked(j):
+                sh.reset()  # latched: their contact is internal to the stack (the engine sums it at its COM)
+                continue
             if rows is None:
                 if self.state is None:
                     raise RuntimeError("HeldContactWrench: no engine state bound (ExternalForces.bind_state)")
@@ -248,6 +254,7 @@ class ExternalForces:
         #: satellite index -> the id it is latched to in a docked stack ("" while free): set by the ODS from its
         #: engine (`DockingEngine.partner_of`)
         self.docked_with: Callable[[int], str] = _free
+        held.docked = lambda i: self.docked_with(i)  # the held wrench's shaping asks the same, whenever it is set
 
     def bind_state(self, rows: EngineRows) -> None:
         """Where the guidance reads the satellites' state: the engine's `rows` (the ODS and `replay --resimulate`

@@ -63,3 +63,27 @@ def test_delayed_measured_contact_comes_out_with_the_scenarios_restitution() -> 
 
     _, raw = run(0.5, 0.010, "none")
     assert raw.collisions and raw.collisions[0].restitution > 1.0  # type: ignore[attr-defined]
+
+
+def test_a_docked_pair_is_never_shaped() -> None:
+    """Latched members press on each other for good (the stack's internal preload): their measured wrenches pass
+    as they are — shaping them would leave the pair "in contact" and ignore every wrench on the stack. Free, the
+    same wrenches pushing the separating pair apart with nothing absorbed first are cut to zero."""
+    from services.core.restitution_shaping import PairShaper, ShapingParams
+    from services.ods.forces import ExternalForces, HeldContactWrench
+    from services.ods.wrench_input import WrenchInput
+
+    def applied(partner: str) -> np.ndarray:
+        held = HeldContactWrench(WrenchInput(2, 1.0, 1.0, 1.0), [PairShaper(0, 1, 1.0, 1.0, ShapingParams(0.5))])
+        forces = ExternalForces([held], held, None, None)  # type: ignore[arg-type]
+        # separating along x: 1 at −0.01 m/s, 2 at +0.01 m/s; the pair pushed apart by ±2 N (returns energy)
+        forces.bind_state(lambda: [([0.0] * 3, [-0.01, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0], [0.0] * 3),
+                                   ([0.3, 0.0, 0.0], [0.01, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0], [0.0] * 3)])
+        forces.docked_with = lambda i: partner
+        held.force[:] = [[-2.0, 0.0, 0.0], [2.0, 0.0, 0.0]]
+        f, t = np.zeros((2, 3)), np.zeros((2, 3))
+        held.add(0.0, 0.001, f, t)
+        return f
+
+    np.testing.assert_array_equal(applied("sat2"), [[-2.0, 0.0, 0.0], [2.0, 0.0, 0.0]])
+    np.testing.assert_array_equal(applied(""), np.zeros((2, 3)))
