@@ -129,6 +129,7 @@ def test_controller_service_tracks_holds_and_takes_gains() -> None:
     finally:
         if fake is not None:
             fake.stop.set()
+            fake.thread.join(timeout=5.0)  # its last put must not race the session's close
         if tap is not None:
             tap.close()
         assert ctl.stop() == 0, ctl.text()[-2000:]
