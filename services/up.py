@@ -7,7 +7,9 @@ full mesh that survives any one process dying. Multicast scouting is off everywh
 Supervision: the scenario starts only once every service it needs shows its liveliness token (unless
 `--no-start`). If a child exits, the supervisor reports it, pauses the scenario through the ODS queryable (the
 ODS also pauses by itself on the lost token, and the controllers hold on a stale target if the ODS is the one
-that died), and keeps the others running: nothing runs half-blind. Ctrl-C / SIGTERM: stop the scenario, then
+that died), and keeps the others running: nothing runs half-blind. When every child has exited it exits too,
+unless services started by hand (a replacement, a second `orbitemu ods`) are still connected through its
+endpoint: it never pulls the well-known endpoint from under them. Ctrl-C / SIGTERM: stop the scenario, then
 SIGTERM every child, SIGKILL what is left after a grace period.
 """
 
@@ -355,6 +357,7 @@ class Supervisor:
                 print(f"scenario {self.scenario_name}: loaded (start it from the dashboard or "
                       f"`orbitemu ctl start --connect {self.endpoint}`)", flush=True)
             next_status = 0.0
+            staying: set[tuple[str, str]] = set()
             while not self.stop.is_set():
                 for c in self.check_children():
                     self.on_child_exit(c)
@@ -362,8 +365,16 @@ class Supervisor:
                     self._publish_status()
                     next_status = time.monotonic() + 0.5
                 if all(c.exit_code is not None for c in self.children):
-                    log.error("every service has exited")
-                    return 1
+                    # services started by hand connect through this endpoint too: never pull it from under them
+                    others = self.bus.alive_peers() - {("supervisor", "up")}
+                    if not others:
+                        log.error("every service has exited")
+                        return 1
+                    if others != staying:
+                        staying = others
+                        log.warning("every service this supervisor started has exited; its endpoint stays up for "
+                                    "the services still connected through it",
+                                    extra={"alive": ",".join(sorted(f"{s}/{i}" for s, i in others))})
                 self.stop.wait(0.05)
             return 0
         finally:

@@ -118,6 +118,11 @@ class ZenohTap:
                     return m
         return None
 
+    def received_keys(self) -> set[str]:
+        """Every key a sample arrived on."""
+        with self.lock:
+            return set(self._by_key)
+
     def snapshot(self) -> list[tuple[str, msgspec.Struct, int]]:
         """A copy of everything received (decoded), in order of receipt."""
         with self.lock:
@@ -130,7 +135,24 @@ class ZenohTap:
     def wait_alive(self, names: list[str], timeout_s: float = 60.0) -> None:
         """Wait for liveliness tokens `emu/alive/<name>`."""
         want = {self.keys.alive(*n.split("/")) for n in names}
-        wait_until(lambda: want <= self.alive, timeout_s, f"liveliness of {sorted(want - self.alive)}")
+        try:
+            wait_until(lambda: want <= self.alive, timeout_s, f"liveliness of {sorted(want - self.alive)}")
+        except AssertionError as err:
+            raise AssertionError(f"{err}; {self.diagnosis(want)}") from None
+
+    def diagnosis(self, keys: set[str]) -> str:
+        """Why a token may not show: the tap's own events on those keys, what a liveliness query answers now
+        (a token that is there but whose PUT event was lost or overtaken by an older DELETE), and which peers
+        this session has a direct link to (Zenoh peers do not forward for each other)."""
+        with self.lock:
+            events = [(round(t * 1e-9, 3), k, up) for t, k, up in self.alive_events if k in keys][-6:]
+        try:
+            now = sorted(str(r.ok.key_expr) for r in self.session.liveliness().get(self.keys.alive_all, timeout=2.0)
+                         if r.ok is not None)
+        except Exception as err:  # the diagnosis must not hide the failure it explains
+            now = [f"query failed: {err}"]
+        peers = sorted(str(z) for z in self.session.info.peers_zid())
+        return f"tap events {events}; liveliness query now {now}; tap's peer links {peers}"
 
     def ods(self, command: str, timeout_s: float = 2.0) -> OdsControlReply:
         """One ODS control query."""

@@ -34,9 +34,10 @@ DEFAULT_RATE_HZ = 50.0
 #: Queue bound [messages]; beyond it the oldest are dropped and counted (≈ 20 s at 5,000 msg/s).
 DEFAULT_QUEUE_MAX = 100_000
 #: Oldest a chunk may get before it is closed, flushed and fsynced [s]. A SIGKILL loses the open chunk and what is
-#: still queued (≤ one drain period, 1/DEFAULT_RATE_HZ = 0.02 s): 0.08 + 0.02 = 0.1 s at most (issue 14; measured in
+#: still queued (≤ one drain period, 1/DEFAULT_RATE_HZ = 0.02 s): 0.05 + 0.02 = 0.07 s, leaving 30 ms of a 0.1 s
+#: bound (issue 14) for a tick that runs late on a loaded machine (0.08 s left none: 0.12 s lost once, measured in
 #: docs/recording.md). The writer's own default (1 s) stays for `simulate`, whose chunks fill by size first.
-DEFAULT_CHUNK_S = 0.08
+DEFAULT_CHUNK_S = 0.05
 #: Longest one drain may write before the tick ends [s] (the rest waits in the queue for the next tick).
 DRAIN_BUDGET_S = 0.05
 
@@ -146,7 +147,7 @@ class RecorderNode(Node):
             "received": self.received, "written": self.written, "dropped": self.dropped, "filtered": self.filtered,
             "errors": self.errors, "queued": len(self._q), "parts": len(self.writer.parts),
             "oversized": self.oversized, "malformed": self.malformed, "clamped_times": self.writer.clamped_times,
-            "lag_s": round(self.lag_s(), 4),
+            "lag_s": round(self.lag_s(), 4), "keys": len(self._types),
         }
 
     def lag_s(self) -> float:

@@ -328,18 +328,34 @@ def check_recording(run: Path, obs: Observed, ph: dict[str, int], loop_stall_s: 
     out: dict[str, object] = {"malformed_at_cut": len(malformed), "pause_after_cut_s": round(pause_s, 3)}
     # the control host's streams: one gap around the cut, nothing lost outside it
     for key in (K.robot_state("robot_1"), K.ft_raw("ft_2"), K.sat_wrench("sat1")):
-        stamps = np.array(sorted(m.timestamp.to_ns() for k, m, _ in msgs  # type: ignore[attr-defined]
-                                 if k == key and ph["start"] <= m.timestamp.to_ns() <= ph["end"]))  # type: ignore[attr-defined]
+        rows = sorted((m.timestamp.to_ns(), t) for k, m, t in msgs  # type: ignore[attr-defined]
+                      if k == key and ph["start"] <= m.timestamp.to_ns() <= ph["end"])  # type: ignore[attr-defined]
+        stamps = np.array([st for st, _ in rows])
+        recv = np.sort(np.array([t for _, t in rows]))
+        # the recording shows the cut: nothing of this key received while the link was down (the recorder's
+        # receive times); the gap ends when the link is back and the data flows again (a new session, or the old
+        # TCP connection delivering what it held): measured 0.97-1.25 s
+        rgaps = np.diff(recv)
+        r_at = (recv[1:] >= ph["down"]) & (recv[:-1] <= ph["back"]) & (rgaps > 0.05e9)
+        assert r_at.any(), (key, "no gap in the receive times at the cut")
+        i = int(np.argmax(np.where(r_at, rgaps, -1)))
+        r0, r1 = int(recv[i]), int(recv[i + 1])
+        assert r1 - r0 >= 0.5e9 and r0 >= ph["down"] - 0.1e9 and r1 <= ph["back"] + 0.5e9, (
+            key, (r1 - r0) / 1e9, (r0 - ph["down"]) / 1e9, (r1 - ph["back"]) / 1e9)
+        # by the senders' stamps, what was sent during the cut is either lost or delivered late. It is lost when
+        # Zenoh's transport closed at its lease (1 s, as long as the cut) and the sessions were re-established. It
+        # is delivered late when the TCP connection outlived the cut: what the sender's queues held arrived after
+        # the link's return, and the rest was dropped (DROP streams). Measured: a stamp gap of 0.81-1.25 s, and
+        # once none (32 robot states stamped inside the cut, all received after it)
         gaps = np.diff(stamps)
-        # the gaps at the cut: those that overlap it (the link down, then the sessions re-established)
         at_cut = (stamps[1:] >= ph["down"]) & (stamps[:-1] <= ph["back"]) & (gaps > 0.05e9)
-        i = int(np.argmax(np.where(at_cut, gaps, -1)))
-        g0, g1 = int(stamps[i]), int(stamps[i + 1])
-        # the gap lies at the cut; it is the cut's 1 s or less: measured 0.97-1.25 s, and 0.81 s once, when the
-        # TCP connection outlived the cut (1 s cut, 1 s lease) and what the sender's queue still held (0.1 s of
-        # the last 0.2 s before the link's return) was delivered late; never under half the cut
-        assert at_cut.any() and g1 - g0 >= 0.5e9 and g0 >= ph["down"] - 0.1e9 and g1 <= ph["back"] + 0.5e9, (
-            key, (g1 - g0) / 1e9, (g0 - ph["down"]) / 1e9, (g1 - ph["up"]) / 1e9)
+        if at_cut.any():
+            i = int(np.argmax(np.where(at_cut, gaps, -1)))
+            g0, g1 = int(stamps[i]), int(stamps[i + 1])
+        else:
+            g0 = g1 = ph["down"]
+        late = [st for st, t in rows if ph["down"] <= st <= ph["back"] and t >= ph["back"]]
+        out[f"delivered_late[{key}]"] = len(late)
         # the cut is the only gap: any other is a stall of the publishing loop itself, no longer than its own worst
         # lateness and the late ticks before it (measured in one process on 2 cores: 0.06-0.22 s next gap for
         # 0.06-0.21 s of lateness, no sample of it seen by the observer either; per node the stalls outgrow the
@@ -354,7 +370,8 @@ def check_recording(run: Path, obs: Observed, ph: dict[str, int], loop_stall_s: 
         lost = {t for t in seen if ph["start"] <= t <= ph["end"] - 1e9 and not ph["down"] <= t <= ph["back"]
                 and not g0 < t < g1} - set(stamps.tolist())
         assert not lost, (key, len(lost), sorted(lost)[:5])
-        out[f"gap_s[{key}]"] = round((g1 - g0) / 1e9, 3)
+        out[f"gap_s[{key}]"] = round((r1 - r0) / 1e9, 3)
+        out[f"stamp_gap_s[{key}]"] = round((g1 - g0) / 1e9, 3)
         out[f"next_gap_s[{key}]"] = round(next_gap / 1e9, 3)
     # the simulator host's own stream: nothing lost that the observer saw (outside the cut), and recorded through
     # the cut with no gap beyond the ODS loop's own stalls, which the observer sees too (0.3-0.5 s measured on
