@@ -11,7 +11,13 @@ started from its installed unit, and reads the recording:
   new value once, while tracking — as bench/e2e_latency.py;
 - deadline misses = the controllers' own counters (ServiceStatus.deadline_misses / cycles) over the run.
 
-Usage: sudo .venv/bin/python bench/two_host_tls.py [--seconds 8] [--rounds 2] [--realtime]
+`--one-process` installs the control computer's four nodes as one `orbitemu host` process
+(`orbitemu-control-host.service`, `deploy install --one-process`); `--realtime` applies every unit's SCHED_FIFO
+priority, `--realtime-simulator` only the ODS's and the recorder's (as the two-host test runs them: on a shared
+2-core machine a control host at FIFO starves everything else, at normal scheduling the recorder starves).
+
+Usage: sudo .venv/bin/python bench/two_host_tls.py [--seconds 8] [--rounds 2] [--one-process]
+       [--realtime | --realtime-simulator]
 """
 
 from __future__ import annotations
@@ -32,7 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from services.deploy import certs  # noqa: E402
-from services.deploy.install import MACHINES  # noqa: E402
+from services.deploy.install import MACHINES, Machine, machine_spec  # noqa: E402
 from services.interfaces.messages import RobotState, ServiceStatus  # noqa: E402
 from tests.support import wait_until  # noqa: E402
 from tests.twohost.lab import K, Lab, Observed, recorded  # noqa: E402
@@ -58,17 +64,21 @@ def plain_copy(tls_prefix: Path, plain: Path) -> None:
             f.write_text(s)
 
 
-def run_variant(hosts: TwoHosts, prefix: Path, cdir: Path, seconds: float, realtime: bool, tls: bool,
-                logs: Path) -> dict[str, dict[str, float]]:
+SIMULATOR_RT = {"orbitemu-recorder.service", "orbitemu-ods.service"}
+
+
+def run_variant(hosts: TwoHosts, prefix: Path, cdir: Path, seconds: float, realtime: str, tls: bool,
+                logs: Path, specs: dict[str, Machine]) -> dict[str, dict[str, float]]:
     """One scenario run on one installed variant: per robot latency percentiles [ms] and deadline misses [%]."""
     logs.mkdir(parents=True)
-    lab = Lab(hosts, prefix, logs, realtime=realtime)
+    lab = Lab(hosts, prefix, logs, realtime=realtime == "all")
     etc = prefix / "etc/orbitemu"
     proto = "tls" if tls else "tcp"
     try:
-        for machine, m in MACHINES.items():
+        for machine, m in specs.items():
             for inst in m.instances:
-                lab.start_unit(machine, inst)
+                lab.start_unit(machine, inst, realtime=realtime == "all" or (
+                    realtime == "simulator" and inst in SIMULATOR_RT))
         lab.spawn("observer", hosts.run_in(hosts.ctl, [
             sys.executable, "-m", "tests.twohost.observer", "--zenoh-config", str(etc / "zenoh/control-pc.json5"),
             "--tls-certificate", str(cdir / "observer.crt"), "--tls-key", str(cdir / "observer.key"),
@@ -150,8 +160,15 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--seconds", type=float, default=8.0, help="scenario seconds per run (default 8)")
     p.add_argument("--rounds", type=int, default=2, help="runs of each variant, interleaved (default 2)")
-    p.add_argument("--realtime", action="store_true", help="apply the units' SCHED_FIFO priorities (chrt)")
+    rt = p.add_mutually_exclusive_group()
+    rt.add_argument("--realtime", action="store_true", help="apply every unit's SCHED_FIFO priority (chrt)")
+    rt.add_argument("--realtime-simulator", action="store_true",
+                    help="apply only the ODS's and the recorder's SCHED_FIFO priorities")
+    p.add_argument("--one-process", action="store_true",
+                   help="the control computer's four nodes in one process (orbitemu-control-host.service)")
     args = p.parse_args()
+    realtime = "all" if args.realtime else "simulator" if args.realtime_simulator else "none"
+    specs = {m: machine_spec(m, args.one_process and m == "control") for m in MACHINES}
     why = namespaces_unavailable()
     if why:
         print(f"two_host_tls: {why}", file=sys.stderr)
@@ -167,19 +184,22 @@ def main() -> int:
         for machine in MACHINES:
             subprocess.run([sys.executable, "-m", "services.cli", "deploy", "install", "--machine", machine,
                             "--prefix", str(tls_prefix), "--certs", str(cdir), "--simulator-address", hosts.sim_addr,
-                            "--control-address", hosts.ctl_addr], check=True, cwd=str(ROOT), capture_output=True)
+                            "--control-address", hosts.ctl_addr,
+                            *(["--one-process"] if specs[machine] is not MACHINES[machine] else [])],
+                           check=True, cwd=str(ROOT), capture_output=True)
         plain_copy(tls_prefix, tmp / "plain")
         for rnd in range(args.rounds):
             order = [("tls", tls_prefix), ("plain", tmp / "plain")]
             for name, prefix in order if rnd % 2 == 0 else order[::-1]:
                 print(f"round {rnd + 1}: {name} ...", flush=True)
-                res = run_variant(hosts, prefix, cdir, args.seconds, args.realtime, name == "tls",
-                                  tmp / f"logs-{name}-{rnd}")
+                res = run_variant(hosts, prefix, cdir, args.seconds, realtime, name == "tls",
+                                  tmp / f"logs-{name}-{rnd}", specs)
                 results.append((name, rnd + 1, res))
     finally:
         hosts.close()
     print(f"\nF/T sample -> set-point latency and controller deadline misses, two hosts (veth), "
-          f"{args.seconds:g} s of collision per run, {'SCHED_FIFO' if args.realtime else 'normal scheduling'}:")
+          f"{args.seconds:g} s of collision per run, control computer "
+          f"{'in one process' if args.one_process else 'one process per node'}, SCHED_FIFO: {realtime}:")
     print("| variant | round | robot | samples | median | p90 | p99 | deadline misses | lost-peer pauses |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for name, rnd, res in results:
