@@ -64,12 +64,24 @@ def write_files(tmp: Path, host: str) -> Path:
     return path
 
 
-def test_live_ur_push_initial_pose_and_protective_stop(tmp_path, monkeypatch) -> None:
+PER_NODE_REASON = (
+    "one process per node on 2 cores: the ODS, the controller, the sensor and the fake UR need ~215 % of the two"
+    " cores (measured: 55, 60, 40, 43 % plus the supervisor), all at SCHED_FIFO, the sensor lowest; it skipped"
+    " 419-855 of 1,250-2,700 cycles, its samples came up to 0.25 s apart (beyond the ODS's hold), and m·Δv/impulse"
+    " was 0.48-1.10 over 11 runs (0.99-1.00 in 3)")
+
+
+@pytest.mark.parametrize("mode", [
+    pytest.param("one-process", id="one-process"),
+    pytest.param("per-node", id="per-node", marks=pytest.mark.unverified(reason=PER_NODE_REASON)),
+])
+def test_live_ur_push_initial_pose_and_protective_stop(tmp_path, monkeypatch, mode: str) -> None:
     """Live: (1) the satellite starts at the fake's TCP mapped into R (0.1 mm / 0.1 mrad); (2) a 0.2 N push of
     0.5 s on the fake's TCP (base x) changes the satellite's velocity along R_R_base·impulse (the impulse the fake
-    delivered on its own clock), by 50-112 % of impulse/mass on this shared machine (see the bound below); (3) a
-    protective stop holds the controller (mode reported by name), pauses the ODS, and only release + resume bring
-    tracking back."""
+    delivered on its own clock) by impulse/mass within 2 % (issue 16's acceptance); (3) a protective stop holds
+    the controller (mode reported by name), pauses the ODS, and only release + resume bring tracking back.
+    `one-process`: the ODS, the controller and the sensor in one `orbitemu host` process (`up --one-process`, the
+    demo's configuration); `per-node`: one process each (held out on 2 cores, PER_NODE_REASON)."""
     q0 = q_at("robot_1", (0.0, 0.03, 0.0))
     robot = Proc([sys.executable, "-m", "tests.fakes.fake_rtde", "--robot", "robot_1", "--q", *map(str, q0)])
     admin = None
@@ -80,7 +92,9 @@ def test_live_ur_push_initial_pose_and_protective_stop(tmp_path, monkeypatch) ->
         monkeypatch.setenv(RTDE_MODULE_ENV, "tests.fakes.fake_rtde")
         # SCHED_FIFO where permitted (CI runs as root; the lab's systemd units do the same): on this shared 2-core
         # machine a starved sensor process misses RTDE packages, and the impulse in them is lost at the source
-        with running_up(str(scenario), "--rt-priority", "auto") as (up, tap, _ep), _dump_on_failure(up, robot):
+        extra = ["--one-process"] if mode == "one-process" else []
+        with running_up(str(scenario), "--rt-priority", "auto", *extra) as (up, tap, _ep), \
+                _dump_on_failure(up, robot):
             rs, sk, wk = "emu/robot/robot_1/state", "emu/sat/sat1/state", "emu/sat/sat1/wrench"
             wait_until(lambda: (m := tap.last(wk)) is not None and not m.faulty, 60, "a good wrench (tare done)")
             tcp0 = np.array(fake.state()["tcp_pose_matrix"])
@@ -113,15 +127,13 @@ def test_live_ur_push_initial_pose_and_protective_stop(tmp_path, monkeypatch) ->
             assert np.linalg.norm(impulse_b) == pytest.approx(0.1, rel=0.02)
             good = [(m.timestamp.to_s(), m.wrench.force) for _, m in tap.of(wk) if not m.faulty]
             seen = sum(np.linalg.norm([f.x, f.y, f.z]) * 0.002 for _, f in good)  # one sample per 2 ms period
-            # Direction exact; magnitude: the 2 % of the acceptance holds in the deterministic run of the same
-            # nodes (test_ur_hardware_path). Live, a starved sensor process (this 2-core machine is shared, load
-            # 30-50 measured) loses the packages of the periods it skips, and the ODS holds a last wrench <= 50 ms:
-            # m·Δv/impulse measured 0.26-1.000 here (1.000 when the machine let the loops run). Bounds: never more
-            # than the impulse + one 50 ms hold (+10 %), at least half of it.
+            # Direction exact; magnitude within the acceptance's 2 %. Measured in one process: 0.996-0.998 in 4
+            # runs (the ODS holds each wrench until the next: a sample the loop skips costs nothing while the push
+            # stays on). One process per node on 2 cores: 0.48-1.10 (PER_NODE_REASON)
             ratio = float(np.dot(dv, expected) / np.dot(expected, expected))
             print(f"live push: impulse {np.linalg.norm(impulse_b):.4f} N·s, m·Δv/impulse = {ratio:.3f}")
             assert np.linalg.norm(np.cross(dv, expected)) <= 0.01 * np.linalg.norm(dv) * np.linalg.norm(expected)
-            assert 0.5 <= ratio <= 1.1 + 0.02, (
+            assert abs(ratio - 1.0) <= 0.02, (
                 dv, expected, f"sensor published {seen:.4f} N·s as good (as far as this tap saw)",
                 _loops(tap))
 
