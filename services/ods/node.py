@@ -36,6 +36,7 @@ from services.interfaces.messages import (
     OdsControlRequest,
     RobotState,
     SatelliteState,
+    ServiceStatus,
     Thrust,
     Time,
     Twist,
@@ -73,6 +74,8 @@ MAX_CATCHUP_S = 0.2
 RECONVERGE_TIMEOUT_S = 30.0
 #: A robot state older than this [s] says nothing about the robot's re-convergence (the controllers publish at 500 Hz).
 ROBOT_STATE_FRESH_S = 0.1
+#: A recorded run starts or resumes only on a recorder status at most this old [s] (it publishes every 0.5 s).
+RECORDER_STATUS_FRESH_S = 3.0
 #: Hold reasons of a robot that cannot re-converge: the resume is abandoned (paused again, with the reason).
 RECONVERGE_FAILURES = ("estop", "protective_stop", "workspace_limit", "joint_limit", "solver_fault")
 
@@ -102,6 +105,7 @@ class OdsNode(Node):
         self._pubs: dict[str, Publisher] = {}
         self._thrust_pubs: dict[str, Publisher] = {}
         self._robot_states: dict[str, Latest[RobotState]] = {}
+        self._recorder_status: Latest[ServiceStatus] | None = None
         self.pause_reason = ""
         #: Start by itself once every peer is alive (`orbitemu ods --start`).
         self.autostart = False
@@ -163,6 +167,8 @@ class OdsNode(Node):
         self._robots()  # the robots' states (their re-convergence on resume)
         #: a recorded run (`orbitemu up --record`) also needs a live recorder: gates start/resume, lost → pause
         self.extra_peers: list[Peer] = [Peer("recorder", "recorder")] if plan.require_recorder else []
+        if plan.require_recorder and self._recorder_status is None:
+            self._recorder_status = self.bus.latest(self.keys.status("recorder", "recorder"), ServiceStatus)
         self._load_robot_watch(plan)
         self.run_state = "loaded"
         self.pause_reason = ""
@@ -200,6 +206,20 @@ class OdsNode(Node):
         return [f"{p.service}/{p.ident}" for p in [*self.peers, *self.extra_peers]
                 if (p.service, p.ident) not in alive]
 
+    def recorder_gaps(self) -> list[str]:
+        """A recorded run: the services of the scenario (this ODS included) the recorder does not receive from
+        yet, by its status's `sources` ([] if the run is not recorded, or in-process). Zenoh's links between
+        processes that start together can take seconds to form on a loaded machine (measured: a recorder with no
+        ODS key 2 s into a run it was alive for); a run started before would miss its start in the recording."""
+        if self._recorder_status is None or not self.extra_peers or self.bus.alive_peers() is None:
+            return []
+        rec = self._recorder_status.get()
+        if rec is None or (self.bus.clock.now_ns() - rec.recv_ns) * 1e-9 > RECORDER_STATUS_FRESH_S:
+            return ["recorder/recorder (no recent status)"]
+        heard = set(str(rec.msg.details.get("sources", "")).split(","))
+        need = [f"ods/{self.ident}", *(f"{p.service}/{p.ident}" for p in self.peers)]
+        return [n for n in need if n not in heard]
+
     def _reply(self, ok: bool, message: str = "") -> OdsControlReply:
         return OdsControlReply(
             ok=ok, state=self.run_state, message=message, scenario=self.scenario_name,
@@ -234,6 +254,10 @@ class OdsNode(Node):
             missing = self.missing_peers()
             if missing:
                 return self._reply(False, f"cannot {cmd}: not alive: {', '.join(missing)}")
+            unheard = self.recorder_gaps()
+            if unheard:
+                return self._reply(False, f"cannot {cmd}: the recorder receives nothing yet from "
+                                   f"{', '.join(unheard)} (its links are still forming; retry)")
             holding = self.robot_holds(starting=cmd == "start")
             if holding:
                 return self._reply(False, f"cannot {cmd}: {'; '.join(holding)}")
@@ -429,7 +453,8 @@ class OdsNode(Node):
         self._follow_estop()
         if self.run_state == "resuming":
             self._check_reconvergence(now_ns)
-        if self.autostart and self.run_state == "loaded" and not self.missing_peers() and not self.estop_engaged:
+        if (self.autostart and self.run_state == "loaded" and not self.missing_peers() and not self.estop_engaged
+                and not self.recorder_gaps()):
             self.autostart = False
             self.control(OdsControlRequest(command="start"))
         if self.run_state in ("running", "resuming"):

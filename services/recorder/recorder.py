@@ -38,6 +38,8 @@ DEFAULT_QUEUE_MAX = 100_000
 #: bound (issue 14) for a tick that runs late on a loaded machine (0.08 s left none: 0.12 s lost once, measured in
 #: docs/recording.md). The writer's own default (1 s) stays for `simulate`, whose chunks fill by size first.
 DEFAULT_CHUNK_S = 0.05
+#: A service counts as heard (`RecorderNode.sources`) while its status arrived this recently [s].
+SOURCE_FRESH_S = 2.0
 #: Longest one drain may write before the tick ends [s] (the rest waits in the queue for the next tick).
 DRAIN_BUDGET_S = 0.05
 
@@ -66,6 +68,9 @@ class RecorderNode(Node):
         self.oversized = 0
         self.malformed = 0
         self._types: dict[str, type | None] = {}
+        #: status key -> its newest receive time [ns]: the services this recorder hears (`sources`)
+        self._status_prefix = f"{writer.keys.prefix}/status/"
+        self._status_seen: dict[str, int] = {}
         #: Where refused samples are counted (the bus's, set by `make_recorder`; None = only the counters).
         self.rejections: Rejections | None = None
 
@@ -107,6 +112,8 @@ class RecorderNode(Node):
                 key, payload, recv_ns = q.popleft()
             except IndexError:
                 break
+            if key.startswith(self._status_prefix) and (key in self._status_seen or len(self._status_seen) < 256):
+                self._status_seen[key] = recv_ns
             if not self.wanted(key):
                 self.filtered += 1
                 continue
@@ -147,8 +154,18 @@ class RecorderNode(Node):
             "received": self.received, "written": self.written, "dropped": self.dropped, "filtered": self.filtered,
             "errors": self.errors, "queued": len(self._q), "parts": len(self.writer.parts),
             "oversized": self.oversized, "malformed": self.malformed, "clamped_times": self.writer.clamped_times,
-            "lag_s": round(self.lag_s(), 4), "keys": len(self._types),
+            "lag_s": round(self.lag_s(), 4), "keys": len(self._types), "sources": self.sources(),
         }
+
+    def sources(self) -> str:
+        """The services this recorder receives from now ("service/id,…", sorted, at most 64): those whose periodic
+        status (every 0.5 s) arrived in the last SOURCE_FRESH_S, recorded or filtered. A recorded run starts only
+        once the recorder hears every service of the scenario (`OdsNode.recorder_gaps`): Zenoh's links between
+        processes that start together can take seconds to form on a loaded machine, and a run started earlier
+        misses its start in the recording."""
+        now = self._clock_ns()
+        fresh = [k for k, t in self._status_seen.items() if now - t <= SOURCE_FRESH_S * 1e9]
+        return ",".join(sorted(k[len(self._status_prefix):] for k in fresh)[:64])
 
     def lag_s(self) -> float:
         """How long the oldest queued sample has waited [s] (0 when the recorder keeps up): what a kill loses on

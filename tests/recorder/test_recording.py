@@ -350,3 +350,25 @@ def test_live_recording_every_key_a_channel(tmp_path: Path) -> None:
         got = recording.channels[key].messages
         assert got == [dict(sample_messages(i))[key] for i in range(40)]
     assert "emu/tf/static/R" in topics and "lab/default.toml" in recording.attachments
+
+
+def test_recorder_sources_are_the_services_heard_recently(tmp_path: Path) -> None:
+    """Truth: a service counts as heard while its status arrived within SOURCE_FRESH_S of now, whether its key is
+    recorded or filtered out; other keys never make a source."""
+    from services.recorder.recorder import SOURCE_FRESH_S, RecorderNode
+
+    now = [T0]
+    w = RecordingWriter(tmp_path / "s.mcap", frame_transforms=False)
+    node = RecorderNode(w, include=["emu/**"], exclude=["emu/status/controller/**"], clock_ns=lambda: now[0])
+    status = codec.encode(m.ServiceStatus(timestamp=m.Time.from_ns(T0), service="ods", id="ods",
+                                          state="running"))
+    node.on_sample("emu/status/ods/ods", status, T0)
+    node.on_sample("emu/status/controller/robot_1", status, T0 + 10)  # filtered: still heard
+    node.on_sample("emu/sat/sat1/state", b"{}", T0 + 20)
+    node.tick(T0)
+    assert node.status()[2]["sources"] == "controller/robot_1,ods/ods"
+    now[0] = T0 + round(SOURCE_FRESH_S * 1e9) + 5  # the ODS's status is now too old, the controller's not yet
+    assert node.sources() == "controller/robot_1"
+    now[0] += 10
+    assert node.sources() == ""
+    node.close()
