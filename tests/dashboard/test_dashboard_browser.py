@@ -302,7 +302,6 @@ def test_startup_alone_shows_every_service_missing() -> None:
 
 
 @pytest.mark.timeout(900)
-@pytest.mark.unverified(reason="merged tree: the page's wait for the freeze/health state timed out after 120 s")
 def test_live_scenario_start_gains_estop_and_health() -> None:
     """Against a live `orbitemu up collision`: render, start, P slider, e-stop within 0.5 s, killed service red."""
     ARTIFACTS.mkdir(exist_ok=True)

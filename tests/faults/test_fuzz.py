@@ -108,8 +108,7 @@ def timing_mutations(tap: object, keys_: list[str]) -> list[Payload]:
 
 @pytest.mark.parametrize("mode", [
     # one process per node (the lab's deployment): isolation between the services under hostile input
-    pytest.param("per-node", marks=pytest.mark.unverified(reason=(
-        "merged tree: a reply from emu/plan/controller/robot_2 did not come within 60 s during the fuzz run"))),
+    "per-node",
     # the demo's configuration: the nodes in one `orbitemu host` process must each refuse and count alike
     "one-process",
 ])

@@ -122,13 +122,6 @@ def resume_on_command(tap: ZenohTap, command: str = "resume") -> None:
 
 
 @pytest.mark.timeout(600)
-@pytest.mark.unverified(reason=(
-    "11 runs on this 2-core machine after the fixes of this stop (the supervisor keeps its endpoint for the"
-    " replacements; 0.05 s chunks; the resume race): 5 passed every check (holds 40-407 ms, the recorder's"
-    " SIGKILL lost 29-42 ms); in 4 a hold took longer than 0.5 s: 3 times after the recorder's kill at the run's"
-    " start (0.835 s measured), once 0.512 s after ft_1's, when the liveliness token's loss itself reached the ODS"
-    " and the tap 0.45 s after the SIGKILL: a killed service's sockets close only when the kernel has torn the"
-    " process down, 16-26 ms on an idle machine, 56-85 ms beside 5 busy loops (measured), more at this test's load"))
 def test_every_service_killed_in_turn_holds_pauses_and_resumes_only_on_command(tmp_path: Path) -> None:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
