@@ -507,8 +507,17 @@ class OdsNode(Node):
                 self._origin_ns += self._bus_ns((todo - max_catchup) * self.step_ns)
                 todo = max_catchup
             step_s = self.plan.step_s
-            if any(self._in_contact):  # emulated contact: one tick at a time (regular 2 ms contact packets);
-                todo = min(todo, self.steps_per_tick)  # scenario time catches up with the clock afterwards
+            spt = self.steps_per_tick
+            if todo > 0 and any(self._in_contact):
+                # emulated contact: one whole tick at a time (scenario time catches up with the clock afterwards)
+                todo = spt - self._steps_done % spt
+            elif todo > 0 and self.plan.lockstep_contact:
+                todo += -(self._steps_done + todo) % spt  # whole ticks: up to the next multiple of the tick
+            # Why whole ticks: the sensors compute each contact packet from the states published, so states on the
+            # tick grid give packets on it, the same partition of the contact as `simulate`'s. An event-driven tick
+            # that came early used to integrate one step of two, and the packets after it were 1 ms long: another
+            # partition, 0.2-0.7 % on the outcome (measured live, one process per node). Scenario time may lead
+            # the clock by less than a tick.
             for _ in range(max(todo, 0)):
                 t0 = self._steps_done * step_s
                 if self._must_wait_for_packet(t0, now_ns):

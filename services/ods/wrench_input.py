@@ -133,6 +133,10 @@ class ContactPackets:
     SEEN = 512
     #: Packets queued per satellite at most (a flood while the scenario is not running cannot grow it).
     MAX_QUEUED = 4096
+    #: A packet whose force [N] and torque [N·m] components are all below this carries nothing. Far above the
+    #: rounding residue a sensor's gravity compensation leaves on "no contact" (≈ 1e-21–1e-15 N for a 10 N
+    #: payload: measured 1e-26–5e-21 N live) and far below any F/T sensor's resolution (mN at best).
+    NEGLIGIBLE = 1e-9
 
     def __init__(self, n_sats: int, force_scale: float, torque_scale: float) -> None:
         self.force_scale, self.torque_scale = float(force_scale), float(torque_scale)
@@ -171,8 +175,11 @@ class ContactPackets:
         """The packet wrench to apply over the step [t0, t0 + step) and consume it, or None if none is due."""
         q = self._queue[index]
         # a zero-force packet wholly in the past carries nothing: drop it, so that a late first packet of a
-        # contact (sent while the bodies approach) cannot shift every packet after it
-        while q and q[0][0] + q[0][1] <= t0_s + 1e-9 and not (q[0][2].any() or q[0][3].any()):
+        # contact (sent while the bodies approach) cannot shift every packet after it. "Zero" within NEGLIGIBLE:
+        # with the deadband off, the packets of bodies far apart carry the compensation's rounding residue, and
+        # taken as force they shifted every later packet, the whole contact included, by the ticks the ODS ran
+        # before the first packet came (measured live, one process per node: 0.25-0.72 % on the outcome)
+        while q and q[0][0] + q[0][1] <= t0_s + 1e-9 and self._negligible(q[0]):
             q.popleft()
             self.skipped += 1
         if not q or q[0][0] > t0_s + 1e-9:
@@ -187,6 +194,13 @@ class ContactPackets:
             q.popleft()
             self.applied += 1
         return f, t
+
+    @classmethod
+    def _negligible(cls, packet: list) -> bool:
+        """True if the queued packet's force and torque are below NEGLIGIBLE in every component."""
+        f, t = packet[2], packet[3]
+        lim = cls.NEGLIGIBLE
+        return bool(np.all(np.abs(f) < lim) and np.all(np.abs(t) < lim))
 
     def queued(self, index: int) -> bool:
         """True if any packet is queued for this satellite."""

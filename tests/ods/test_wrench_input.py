@@ -96,3 +96,27 @@ def test_bad_push_rejected() -> None:
         PushSchedule([[Push(0.0, -1.0, F, T)]])
     with pytest.raises(ValueError, match="t1_s > t0_s"):
         PushSchedule([[]]).mean_wrench(1.0, 1.0)
+
+
+def test_late_packets_with_only_a_rounding_residue_do_not_shift_the_contact() -> None:
+    """Regression (live, one process per node: 0.25-0.72 % on the e-stop test's outcome): the ODS ran two ticks
+    before the first packets came; they carried only the gravity compensation's rounding residue (≈ 1e-21 N, the
+    deadband off) and, taken as force, shifted every later packet — the contact's included — by those ticks.
+    Truth: the spec — a late packet that carries nothing is dropped, the contact's packets are applied on time,
+    and a late packet that does carry force is still applied exactly once (shifted), never dropped."""
+    from services.ods.wrench_input import ContactPackets
+
+    dt = 0.001
+    pk = ContactPackets(1, force_scale=1.0, torque_scale=1.0)
+    residue = np.array([2.4e-21, -1e-26, 0.0])
+    pk.add(0, 0.000, 2 * dt, residue, np.zeros(3))  # late: the ODS is at 4 ms already
+    pk.add(0, 0.002, 2 * dt, residue, np.array([0.0, 3e-22, 0.0]))
+    pk.add(0, 0.004, 2 * dt, np.array([0.0045, 0.0, 0.0]), np.zeros(3))  # the first touch, on time
+    got = [pk.take(0, t0, dt) for t0 in (0.004, 0.005)]
+    assert [g[0][0] for g in got if g is not None] == [0.0045, 0.0045]
+    assert pk.skipped == 2 and pk.applied == 1 and not pk.pending()
+    # a late packet with a force of physical size (1 mN) is applied, shifted, not dropped
+    pk2 = ContactPackets(1, force_scale=1.0, torque_scale=1.0)
+    pk2.add(0, 0.000, 2 * dt, np.array([1e-3, 0.0, 0.0]), np.zeros(3))
+    got2 = [pk2.take(0, t0, dt) for t0 in (0.004, 0.005)]
+    assert [g[0][0] for g in got2 if g is not None] == [1e-3, 1e-3] and pk2.skipped == 0 and pk2.applied == 1

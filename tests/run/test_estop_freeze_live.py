@@ -5,8 +5,9 @@ Truth: `simulate` of the same scenario without the interruption. The scenario is
 (10 N/m: 0.85 s of contact, so a command sent from here lands inside it on a busy machine), no sensor noise and no
 deadband (a pause adds sensor samples, so with noise the interrupted run sees another noise sequence: 1–3 % on a
 final velocity between seeds; the deadband would swallow most of the soft contact's force). Live and simulated
-contacts are computed from the same ODS states in lockstep, so the live outcome equals the simulated one up to the
-packet lengths a late tick changes: well inside the 1 % of the issue.
+contacts are computed from the same ODS states in lockstep, on the same tick grid (docs/ods.md), so the live outcome
+equals the simulated one (measured: 1e-15 relative, in one process and with one process per node); the bound is the
+issue's 1 %.
 """
 
 from __future__ import annotations
@@ -101,15 +102,8 @@ def scenario_time(tap: object) -> float:
 
 @pytest.mark.timeout(600)
 @pytest.mark.parametrize("kind, mode", [
-    # one process per node (the lab's deployment): on a 2-core machine the five 500 Hz processes overload it
-    pytest.param("estop", "per-node", marks=pytest.mark.unverified(
-        reason="lockstep contact on every interval: kicks gone (restitution 0.2018 for 0.2), but one satellite's"
-        " final velocity 1.7 % off simulate (the other 0.06 %): a state lost in transport lets one sensor step a"
-        " longer packet than the other (bound 1 %)")),
-    pytest.param("pause", "per-node", marks=pytest.mark.unverified(
-        reason="lockstep contact on every interval: passed 3 of 4 live runs (restitution 0.2013-0.2018); the fourth"
-        " gave an asymmetric kick (sat1 +0.208, sat2 -0.078 m/s, e = 3.6): one satellite got an impulse the other"
-        " did not, cause not found yet")),
+    # one process per node (the lab's deployment): the sensors' packets reach the ODS over Zenoh, late or early
+    ("estop", "per-node"), ("pause", "per-node"),
     # the demo's configuration: the nodes in one `orbitemu host` process, the e-stop and pause still over Zenoh
     ("estop", "one-process"), ("pause", "one-process"),
 ])
