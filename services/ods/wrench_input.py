@@ -140,7 +140,8 @@ class ContactPackets:
 
     def __init__(self, n_sats: int, force_scale: float, torque_scale: float) -> None:
         self.force_scale, self.torque_scale = float(force_scale), float(torque_scale)
-        self._queue: list[deque[list]] = [deque() for _ in range(n_sats)]  # [start, remaining, f, t]
+        #: [start, remaining, f, t, taken]: `taken` once a step has used part of it
+        self._queue: list[deque[list]] = [deque() for _ in range(n_sats)]
         self._seen: list[deque[float]] = [deque(maxlen=self.SEEN) for _ in range(n_sats)]
         self.applied = 0
         self.duplicates = 0
@@ -163,7 +164,7 @@ class ContactPackets:
         if len(q) >= self.MAX_QUEUED:
             self.overflow += 1
             return False
-        q.append([t_from, duration, f * self.force_scale, t * self.torque_scale])
+        q.append([t_from, duration, f * self.force_scale, t * self.torque_scale, False])
         if len(q) > 1 and q[-2][0] > t_from:  # keep start order (a packet overtaken in transport): insert it
             entry, i = q.pop(), len(q)
             while i > 0 and q[i - 1][0] > t_from:
@@ -185,8 +186,9 @@ class ContactPackets:
         if not q or q[0][0] > t0_s + 1e-9:
             return None
         head = q[0]
-        if head[0] < t0_s - step_s + 1e-9:  # started before this step: arrived late, applied shifted
-            self.late += 1
+        if not head[4]:  # its first step: late if it started a step or more before (arrived late, shifted)
+            head[4] = True
+            self.late += int(head[0] < t0_s - step_s + 1e-9)
         used = min(step_s, head[1])
         head[1] -= used
         f, t = head[2] * (used / step_s), head[3] * (used / step_s)

@@ -120,3 +120,20 @@ def test_late_packets_with_only_a_rounding_residue_do_not_shift_the_contact() ->
     pk2.add(0, 0.000, 2 * dt, np.array([1e-3, 0.0, 0.0]), np.zeros(3))
     got2 = [pk2.take(0, t0, dt) for t0 in (0.004, 0.005)]
     assert [g[0][0] for g in got2 if g is not None] == [1e-3, 1e-3] and pk2.skipped == 0 and pk2.applied == 1
+
+
+def test_a_packet_is_counted_late_once_and_only_when_it_was() -> None:
+    """Regression: the status's `contact_packets_late` counted the second 1 ms step of every on-time 2 ms packet
+    (measured live: 886 "late" of 890 packets, none of them late). Truth: the spec — a packet is late when its
+    first step comes a step or more after its start; counted once, however many steps it spans."""
+    from services.ods.wrench_input import ContactPackets
+
+    dt = 0.001
+    pk = ContactPackets(1, force_scale=1.0, torque_scale=1.0)
+    for k in range(3):  # on time: [0, 2), [2, 4), [4, 6) ms, taken from their start
+        pk.add(0, 2 * k * dt, 2 * dt, np.array([1.0, 0.0, 0.0]), np.zeros(3))
+    assert all(pk.take(0, k * dt, dt) is not None for k in range(6))
+    assert pk.applied == 3 and pk.late == 0
+    pk.add(0, 0.006, 2 * dt, np.array([1.0, 0.0, 0.0]), np.zeros(3))  # arrives when the ODS is at 9 ms
+    assert all(pk.take(0, t0, dt) is not None for t0 in (0.009, 0.010))
+    assert pk.applied == 4 and pk.late == 1
