@@ -140,7 +140,7 @@ class ContactPackets:
 
     def __init__(self, n_sats: int, force_scale: float, torque_scale: float) -> None:
         self.force_scale, self.torque_scale = float(force_scale), float(torque_scale)
-        #: [start, remaining, f, t, taken]: `taken` once a step has used part of it
+        #: [start, remaining, f, t, taken, end]: `taken` once a step has used part of it
         self._queue: list[deque[list]] = [deque() for _ in range(n_sats)]
         self._seen: list[deque[float]] = [deque(maxlen=self.SEEN) for _ in range(n_sats)]
         self.applied = 0
@@ -164,7 +164,7 @@ class ContactPackets:
         if len(q) >= self.MAX_QUEUED:
             self.overflow += 1
             return False
-        q.append([t_from, duration, f * self.force_scale, t * self.torque_scale, False])
+        q.append([t_from, duration, f * self.force_scale, t * self.torque_scale, False, t_from + duration])
         if len(q) > 1 and q[-2][0] > t_from:  # keep start order (a packet overtaken in transport): insert it
             entry, i = q.pop(), len(q)
             while i > 0 and q[i - 1][0] > t_from:
@@ -180,7 +180,7 @@ class ContactPackets:
         # with the deadband off, the packets of bodies far apart carry the compensation's rounding residue, and
         # taken as force they shifted every later packet, the whole contact included, by the ticks the ODS ran
         # before the first packet came (measured live, one process per node: 0.25-0.72 % on the outcome)
-        while q and q[0][0] + q[0][1] <= t0_s + 1e-9 and self._negligible(q[0]):
+        while q and q[0][5] <= t0_s + 1e-9 and self._negligible(q[0]):  # its end, not start + what is left
             q.popleft()
             self.skipped += 1
         if not q or q[0][0] > t0_s + 1e-9:

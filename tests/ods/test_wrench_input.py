@@ -137,3 +137,19 @@ def test_a_packet_is_counted_late_once_and_only_when_it_was() -> None:
     pk.add(0, 0.006, 2 * dt, np.array([1.0, 0.0, 0.0]), np.zeros(3))  # arrives when the ODS is at 9 ms
     assert all(pk.take(0, t0, dt) is not None for t0 in (0.009, 0.010))
     assert pk.applied == 4 and pk.late == 1
+
+
+def test_an_empty_packet_taken_on_time_is_applied_whole_not_dropped_halfway() -> None:
+    """Regression: "wholly in the past" was judged from the start plus what was left of a packet, so every empty
+    on-time 2 ms packet was dropped after its first 1 ms step and counted skipped, not applied (the status's
+    `contact_packets` showed 890 of the 2,250 packets of a run). Truth: the spec — a packet taken from its start
+    is applied exactly once, over its whole interval, whatever its force."""
+    from services.ods.wrench_input import ContactPackets
+
+    dt = 0.001
+    pk = ContactPackets(1, force_scale=1.0, torque_scale=1.0)
+    for k in range(3):
+        pk.add(0, 2 * k * dt, 2 * dt, np.zeros(3), np.zeros(3))
+    got = [pk.take(0, k * dt, dt) for k in range(6)]
+    assert all(g is not None and not g[0].any() for g in got)
+    assert pk.applied == 3 and pk.skipped == 0 and pk.late == 0 and not pk.pending()
