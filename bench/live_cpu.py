@@ -12,7 +12,7 @@ into it, then a `--seconds` window in steady state measured from outside:
 - F/T sample → set-point latency (`RobotState.latency_s` while tracking, each new value once): median, p99;
 and beside them each node's tick in `orbitemu simulate` (the same nodes timed in-process on the simulated clock).
 
-Usage: .venv/bin/python bench/live_cpu.py [--seconds 60] [--warmup 6] [--rounds 1] [--browser]
+Usage: .venv/bin/python bench/live_cpu.py [--seconds 60] [--warmup 6] [--rounds 1] [--browser] [--up-args='--nice 0']
        [--env ZENOH_RUNTIME='(rx: (handover: app), ...)'] [--env ORBITEMU_SUBSCRIPTIONS=drained]
        [--variant-seconds 30] [--modes per-process,one-process]
 """
@@ -115,9 +115,24 @@ class Window:
     latency: dict[str, tuple[float, float, int]] = field(default_factory=dict)  # robot → (median, p99 ms, n)
     load: tuple[float, float, float] = (0.0, 0.0, 0.0)
     ticks_per_s: float = 0.0
+    shares: dict[str, str] = field(default_factory=dict)  # process → nice, slice, autogroup nice
 
 
-def measure(mode: str, extra_env: dict[str, str], seconds: float, warmup: float, browser: bool) -> Window:
+def share(pid: int) -> str:
+    """How the kernel shares the CPU with a process: its main thread's nice value and slice, its session's
+    autogroup nice (what `--nice` / `--slice-us` set)."""
+    try:
+        nice = os.getpriority(os.PRIO_PROCESS, pid)
+        sched = Path(f"/proc/{pid}/sched").read_text()
+        sl = next((int(x.split(":")[1]) for x in sched.splitlines() if x.startswith("se.slice")), 0)
+        group = Path(f"/proc/{pid}/autogroup").read_text().split("nice")[-1].strip()
+    except (OSError, ValueError):
+        return "?"
+    return f"nice {nice}, slice {sl / 1e3:.0f} µs, autogroup nice {group}"
+
+
+def measure(mode: str, extra_env: dict[str, str], seconds: float, warmup: float, browser: bool,
+            up_args: tuple[str, ...] = ()) -> Window:
     """Run one configuration and measure its steady-state window."""
     port = free_port()
     argv = [sys.executable, "-m", "services.cli", "up", "collision", "--no-start", "--quiet", "--zenoh-port",
@@ -125,8 +140,10 @@ def measure(mode: str, extra_env: dict[str, str], seconds: float, warmup: float,
     argv += ["--dashboard-port", str(free_port())] if browser else ["--headless"]
     if mode == "one-process":
         argv.append("--one-process")
+    argv += up_args
     env = {**os.environ, **extra_env}
-    label = mode + (" + dashboard + chromium" if browser else "") + "".join(f" {k}={v}" for k, v in extra_env.items())
+    label = (mode + (" + dashboard + chromium" if browser else "") + "".join(f" {k}={v}" for k, v in extra_env.items())
+             + (f" [up {' '.join(up_args)}]" if up_args else ""))
     up = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                           start_new_session=True, env=env)
     lines: list[str] = []
@@ -189,6 +206,7 @@ def measure(mode: str, extra_env: dict[str, str], seconds: float, warmup: float,
             t1 = time.monotonic()
             s1 = {k: v for k, v in status.items()}
         w = Window(label, t1 - t0, load=os.getloadavg())
+        w.shares = {name: share(pid) for name, pid in pids.items()}
         dt = t1 - t0
         chrome = [0.0, 0, 0.0]
         for n in procs:
@@ -271,6 +289,8 @@ def report(w: Window) -> None:
     print(f"   the 500 Hz services' CPU {total:.0f} % of a core (the dashboard and the browser listed, not summed)")
     for n, (cpu, nt, cs) in sorted(w.processes.items()):
         print(f"   {n:22} {cpu:6.1f} % CPU  {nt:3d} threads  {cs:7.0f} context switches/s")
+    for n, text in sorted(w.shares.items()):
+        print(f"   {n:22} {text}")
     per_tick = w.main_us_per_period * 500.0 / w.ticks_per_s if w.ticks_per_s else 0.0
     print(f"   main thread of robot_1's process: {w.main_us_per_period:.0f} µs CPU per 2 ms period "
           f"({per_tick:.0f} µs per controller tick run: {w.ticks_per_s:.0f} ticks/s), "
@@ -294,24 +314,33 @@ def main() -> int:
     ap.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
                     help="also run every mode with this environment variable, e.g. ZENOH_RUNTIME='(...)' or "
                          "ORBITEMU_SUBSCRIPTIONS=drained (repeatable: one variant each)")
+    ap.add_argument("--up-args", action="append", default=[], metavar="'ARGS'",
+                    help="also run every mode (and with --browser, every mode with the browser) with these extra "
+                         "`up` flags, e.g. --up-args='--nice 0 --slice-us 0' (repeatable: one variant each)")
     ap.add_argument("--variant-seconds", type=float, default=0.0,
                     help="window of the --env variants [s] (default: --seconds)")
     args = ap.parse_args()
     sims = simulate_ticks()
     print("orbitemu simulate collision, CPU µs per tick: " + ", ".join(f"{k} {v:.0f}" for k, v in sims.items()))
     modes = args.modes.split(",")
-    configs: list[tuple[str, dict[str, str], bool, float]] = [(m, {}, False, args.seconds) for m in modes]
+    Config = tuple[str, dict[str, str], bool, float, tuple[str, ...]]
+    configs: list[Config] = [(m, {}, False, args.seconds, ()) for m in modes]
     if args.browser:
-        configs += [(m, {}, True, args.seconds) for m in modes]
+        configs += [(m, {}, True, args.seconds, ()) for m in modes]
+    for extra in args.up_args:
+        flags = tuple(extra.split())
+        configs += [(m, {}, False, args.seconds, flags) for m in modes]
+        if args.browser:
+            configs += [(m, {}, True, args.seconds, flags) for m in modes]
     for item in args.env:
         key, sep, value = item.partition("=")
         if not sep:
             ap.error(f"--env {item!r}: expected KEY=VALUE")
-        configs += [(m, {key: value}, False, args.variant_seconds or args.seconds) for m in modes]
+        configs += [(m, {key: value}, False, args.variant_seconds or args.seconds, ()) for m in modes]
     for k in range(args.rounds):
-        for mode, env, browser, seconds in (configs if k % 2 == 0 else configs[::-1]):
+        for mode, env, browser, seconds, flags in (configs if k % 2 == 0 else configs[::-1]):
             try:
-                report(measure(mode, env, seconds, args.warmup, browser))
+                report(measure(mode, env, seconds, args.warmup, browser, flags))
             except Exception as err:  # one configuration failing (e.g. a Zenoh runtime too small) is a result
                 print(f"\n== {mode} {env} {'+ browser' if browser else ''}: FAILED: {err}")
     print(f"\n{os.cpu_count()} cores; a shared machine: compare the configurations of one run, not across runs")

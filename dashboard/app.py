@@ -71,6 +71,7 @@ from services.interfaces.scenario import SCENARIO_DIR, list_scenarios
 from services.interfaces.tomlconfig import ConfigError
 from services.plan import DashboardPlan, load_plan
 from services.reload import PLAN_SERVICES, load_everywhere
+from services.runtime.fair_share import DASHBOARD_NICE, set_nice
 from services.runtime.sdnotify import SdNotify
 from services.runtime.service import (
     base_parser,
@@ -1071,6 +1072,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="no environment map and no shadows (fast software rendering: tests, old laptops)")
     g.add_argument("--expect-recorder", action="store_true",
                    help="list the recorder as an expected service in the health panel (when `up --record` runs one)")
+    p.set_defaults(nice=DASHBOARD_NICE)
     return p
 
 
@@ -1181,6 +1183,8 @@ def main(argv: list[str] | None = None) -> int:
             log.error("cannot start", extra={"error": str(err).strip('"')})
             return 2
         app.start()
+        if args.nice and (problem := set_nice(args.nice)):  # after every thread is started: all of them
+            log.warning(problem)
         port = server.get_port() if proxy is None else proxy.port
         access = server.gui.add_markdown(connected_text(proxy, len(server.get_clients())))
         shown_host = "127.0.0.1" if opts.host in ("0.0.0.0", "127.0.0.1", "localhost") else opts.host

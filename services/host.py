@@ -38,10 +38,12 @@ from services.runtime.service import (
     Node,
     ServiceConfig,
     StatusPublisher,
+    add_share_args,
     add_zenoh_args,
     drained_subscriptions,
     install_stop_signals,
     lock_memory,
+    normal_share,
     set_realtime,
     setup_logging,
     zenoh_options,
@@ -114,6 +116,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--log-format", default="", choices=["", "logfmt", "json"], help="log line format")
     p.add_argument("--rt-priority", type=int, default=0, metavar="1-99",
                    help="run every thread with SCHED_FIFO at this priority and lock the memory (0 = off)")
+    add_share_args(p)
     p.add_argument("--time-driven", action="store_true",
                    help="tick every node only at its fixed phase, never early on arriving data")
     p.add_argument("--can-emulator", action="store_true",
@@ -178,6 +181,8 @@ def main(argv: list[str] | None = None) -> int:
         if not args.rt_priority and os.sched_getscheduler(0) == os.SCHED_FIFO:
             problem = lock_memory()  # real-time given by systemd (CPUSchedulingPolicy=fifo): lock memory too
         if problem:
+            log.warning(problem)
+        for problem in normal_share(args, True):  # the loop runs on this thread
             log.warning(problem)
         loop = PhasedLoop([PhasedEntry(f"{s}/{i}", n.tick, round(1e9 / n.rate_hz), round((n.phase_s or 0.0) * 1e9))
                            for s, i, n in nodes])

@@ -36,7 +36,8 @@ from services.interfaces.keys import Keys
 from services.interfaces.messages import OdsCommand, OdsControlReply, OdsControlRequest, ServiceStatus, Time
 from services.interfaces.tomlconfig import ConfigError
 from services.plan import Overrides, RunPlan, load_plan
-from services.runtime.service import setup_logging
+from services.runtime.fair_share import DASHBOARD_NICE, nice_flag, nice_permitted
+from services.runtime.service import DEFAULT_SLICE_US, setup_logging
 from services.runtime.zenoh_bus import QueryError, ZenohBus, ZenohOptions
 
 log = logging.getLogger("orbitemu.up")
@@ -81,6 +82,38 @@ def rt_permitted(priority: int) -> bool:
         return False
     os.sched_setscheduler(0, policy, param)  # back to what it was (lowering is always allowed)
     return True
+
+
+#: `--nice auto`: the one-process host's nice value where permitted. Its session then weighs ≈ 9× a nice-0 one
+#: (a browser's), so the one loop that needs 1.3 ms of every 2 ms gets it first; per process (five sessions at
+#: -10) the browser was left 16 % of a core, so auto leaves that mode at 0 (docs/benchmarks.md, issue 19).
+NICE_ONE_PROCESS = -10
+NICE_AUTO = 100
+
+
+def up_nice_arg(text: str) -> int:
+    """`--nice`: "auto" (→ `NICE_AUTO`) or a nice value -20..19."""
+    if text.strip().lower() == "auto":
+        return NICE_AUTO
+    return nice_flag(text)
+
+
+def resolve_nice(requested: int, one_process: bool, realtime: bool) -> int:
+    """The nice value `up` passes to the 500 Hz process(es): auto → `NICE_ONE_PROCESS` for `--one-process` where
+    permitted (logged either way), else 0; an explicit value as given (a child that may not set it says so)."""
+    if realtime:
+        return 0  # SCHED_FIFO: nice values do not apply
+    if requested != NICE_AUTO:
+        return requested
+    if not one_process:
+        return 0
+    if nice_permitted(NICE_ONE_PROCESS):
+        log.info("normal scheduling with priority", extra={"host_nice": NICE_ONE_PROCESS})
+        return NICE_ONE_PROCESS
+    log.info(f"normal scheduling at nice 0: nice {NICE_ONE_PROCESS} for the one-process loop needs root or "
+             "CAP_SYS_NICE (with a browser on the same 2-core machine it then misses fewer deadlines, "
+             "docs/benchmarks.md)")
+    return 0
 
 
 def resolve_rt_priority(requested: int) -> int:
@@ -201,6 +234,10 @@ class Supervisor:
         if self.args.rt_priority and command in RT_PRIORITY_OFFSET:
             prio = max(1, self.args.rt_priority + RT_PRIORITY_OFFSET[command])
             base += ["--rt-priority", str(prio)]
+        if self.args.nice and command in RT_PRIORITY_OFFSET and not self.args.rt_priority:
+            base += ["--nice", str(self.args.nice)]
+        if command in RT_PRIORITY_OFFSET and self.args.slice_us != DEFAULT_SLICE_US:
+            base += ["--slice-us", str(self.args.slice_us)]
         if self.args.time_driven and command in ("ods", "controller", "host"):
             base += ["--time-driven"]
         return base + list(extra)
@@ -230,7 +267,8 @@ class Supervisor:
             extra = ["--out", self.args.record] + (["--overwrite"] if self.args.overwrite else [])
             kids.append(Child("recorder", "recorder", "recorder", self._argv("recorder", *extra)))
         if not self.args.headless:
-            extra = ["--port", str(self.args.dashboard_port)] + (["--expect-recorder"] if self.args.record else [])
+            extra = ["--port", str(self.args.dashboard_port), "--nice", str(self.args.dashboard_nice)] + (
+                ["--expect-recorder"] if self.args.record else [])
             kids.append(Child("dashboard", "dashboard", "dashboard", self._argv("dashboard", *extra)))
         return kids
 
@@ -425,6 +463,15 @@ def main(argv: list[str] | None = None) -> int:
                    help="SCHED_FIFO priority of the 500 Hz loops (controllers N, ODS N-1, sensors N-2) with locked "
                         f"memory; auto: {RT_AUTO_PRIORITY} where this user may (root, CAP_SYS_NICE or an "
                         "RLIMIT_RTPRIO), else normal scheduling; 0 (default) = normal scheduling")
+    p.add_argument("--nice", type=up_nice_arg, default=NICE_AUTO, metavar="auto|-20..19",
+                   help="normal scheduling: nice value of the 500 Hz process(es) (their threads and sessions); auto "
+                        f"(default): {NICE_ONE_PROCESS} for the one process of --one-process where this user may "
+                        "(root, CAP_SYS_NICE), else 0")
+    p.add_argument("--dashboard-nice", type=nice_flag, default=DASHBOARD_NICE, metavar="-20..19",
+                   help=f"the dashboard's nice value (default {DASHBOARD_NICE}: it yields the CPU to the loops)")
+    p.add_argument("--slice-us", type=int, default=DEFAULT_SLICE_US, metavar="US",
+                   help=f"normal scheduling: the time slice the 500 Hz loop threads ask for (default "
+                        f"{DEFAULT_SLICE_US}; 0 = the kernel's)")
     p.add_argument("--time-driven", action="store_true",
                    help="the ODS and controllers tick only at their fixed phase, never early on arriving data")
     p.add_argument("--can-emulator", action="store_true",
@@ -438,6 +485,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     setup_logging("supervisor", "up", "info")
     args.rt_priority = resolve_rt_priority(args.rt_priority)
+    args.nice = resolve_nice(args.nice, args.one_process, bool(args.rt_priority))
     try:
         sup = Supervisor(args)
     except (ConfigError, FileNotFoundError, ValueError, KeyError) as err:

@@ -29,6 +29,7 @@ from services.interfaces.keys import Keys
 from services.interfaces.messages import ServiceStatus, Time
 from services.interfaces.tomlconfig import ConfigError, load
 from services.runtime.bus import Bus, Inbox, Latest, Received
+from services.runtime.fair_share import SLICE_MAX_US, SLICE_MIN_US, nice_flag, request_slice, set_nice
 from services.runtime.loop import FixedRateLoop, LoopStats
 from services.runtime.sdnotify import SdNotify
 from services.runtime.zenoh_bus import ZenohBus, ZenohOptions, add_zenoh_args, options_from_args
@@ -37,6 +38,11 @@ from services.runtime.zenoh_log import init_zenoh_log, log_session
 log = logging.getLogger("orbitemu")
 
 STATUS_PERIOD_S = 0.5
+#: The time slice a 500 Hz loop thread asks for under normal scheduling [µs] (`--slice-us`): the shortest the
+#: kernel grants; picked sooner on wake-up than the kernel's default 0.7–3 ms (docs/benchmarks.md, issue 19).
+DEFAULT_SLICE_US = 100
+#: A loop at this rate or faster asks for the short slice (the recorder's and dashboard's do not).
+FAST_LOOP_HZ = 100.0
 
 
 class ZenohSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -218,10 +224,33 @@ def base_parser(prog: str, description: str, needs_id: bool) -> argparse.Argumen
     p.add_argument("--rt-priority", type=int, default=0, metavar="1-99",
                    help="run every thread with SCHED_FIFO at this priority and lock the memory (needs root or "
                         "CAP_SYS_NICE + CAP_IPC_LOCK; 0 = off)")
+    add_share_args(p)
     p.add_argument("--time-driven", action="store_true",
                    help="tick only at the fixed phase of the time grid, never early on arriving data")
     add_zenoh_args(p)
     return p
+
+
+def add_share_args(p: argparse.ArgumentParser) -> None:
+    """`--nice` and `--slice-us`: the process's share of the CPU under normal scheduling (`normal_share`)."""
+    p.add_argument("--nice", type=nice_flag, default=0, metavar="-20..19",
+                   help="normal scheduling: this process's nice value, for its threads and its session's autogroup "
+                        "(below 0 needs root or CAP_SYS_NICE; 0 = leave as started; default %(default)s)")
+    p.add_argument("--slice-us", type=int, default=DEFAULT_SLICE_US, metavar="US",
+                   help=f"normal scheduling: the time slice a 500 Hz loop thread asks the kernel for "
+                        f"(Linux ≥ 6.12; {SLICE_MIN_US}-{SLICE_MAX_US}, 0 = the kernel's; default "
+                        f"{DEFAULT_SLICE_US})")
+
+
+def normal_share(args: argparse.Namespace, fast_loop: bool) -> list[str]:
+    """Under normal scheduling, the process's nice value (`--nice`) and, for a fast loop on the calling thread,
+    its time slice (`--slice-us`): services/runtime/fair_share.py. Returns what could not be set."""
+    problems = []
+    if args.nice and (msg := set_nice(args.nice)):
+        problems.append(msg)
+    if fast_loop and (msg := request_slice(args.slice_us)):
+        problems.append(msg)
+    return problems
 
 
 def set_realtime(priority: int) -> str:
@@ -360,6 +389,8 @@ def run_node_service(
         if not args.rt_priority and os.sched_getscheduler(0) == os.SCHED_FIFO:
             problem = lock_memory()  # real-time given by systemd (CPUSchedulingPolicy=fifo): lock memory too
         if problem:
+            log.warning(problem)
+        for problem in normal_share(args, node.rate_hz >= FAST_LOOP_HZ):
             log.warning(problem)
         bus.announce()  # alive = built and about to tick (peers gate their start on it)
         loop = FixedRateLoop(node.rate_hz, phase_s=node.phase_s)
