@@ -142,7 +142,10 @@ class ContactPackets:
         self.force_scale, self.torque_scale = float(force_scale), float(torque_scale)
         #: [start, remaining, f, t, taken, end]: `taken` once a step has used part of it
         self._queue: list[deque[list]] = [deque() for _ in range(n_sats)]
-        self._seen: list[deque[float]] = [deque(maxlen=self.SEEN) for _ in range(n_sats)]
+        # the interval starts seen, per satellite: in arrival order (the oldest is forgotten first) and as a set
+        # (a membership test in the 512-deep deque alone took 14 µs, several per period)
+        self._seen: list[deque[float]] = [deque() for _ in range(n_sats)]
+        self._seen_set: list[set[float]] = [set() for _ in range(n_sats)]
         self.applied = 0
         self.duplicates = 0
         self.late = 0
@@ -156,10 +159,14 @@ class ContactPackets:
         if not (math.isfinite(t_from) and duration > 0.0 and np.all(np.isfinite(f)) and np.all(np.isfinite(t))):
             return False
         key = round(t_from, 9)
-        if key in self._seen[index]:
+        seen, seen_set = self._seen[index], self._seen_set[index]
+        if key in seen_set:
             self.duplicates += 1
             return False
-        self._seen[index].append(key)
+        seen.append(key)
+        seen_set.add(key)
+        if len(seen) > self.SEEN:
+            seen_set.discard(seen.popleft())
         q = self._queue[index]
         if len(q) >= self.MAX_QUEUED:
             self.overflow += 1
@@ -223,3 +230,5 @@ class ContactPackets:
             q.clear()
         for s in self._seen:
             s.clear()
+        for ss in self._seen_set:
+            ss.clear()

@@ -153,3 +153,25 @@ def test_an_empty_packet_taken_on_time_is_applied_whole_not_dropped_halfway() ->
     got = [pk.take(0, k * dt, dt) for k in range(6)]
     assert all(g is not None and not g[0].any() for g in got)
     assert pk.applied == 3 and pk.skipped == 0 and pk.late == 0 and not pk.pending()
+
+
+def test_duplicates_are_recognised_over_the_last_seen_starts_and_only_those() -> None:
+    """Spec: a packet whose interval start was among the last `SEEN` starts is a duplicate (applied once, never
+    twice); an older start is forgotten, so memory stays bounded. (The starts are kept in a set beside their
+    arrival order: the membership test in the 512-deep deque alone cost 14 µs, several times per period.)"""
+    from services.ods.wrench_input import ContactPackets
+
+    dt = 0.001
+    pk = ContactPackets(2, force_scale=1.0, torque_scale=1.0)
+    f, z = np.array([1.0, 0.0, 0.0]), np.zeros(3)
+    n = ContactPackets.SEEN
+    assert all(pk.add(0, 2 * k * dt, 2 * dt, f, z) for k in range(n))
+    assert not pk.add(0, 0.0, 2 * dt, f, z) and not pk.add(0, 2 * (n - 1) * dt, 2 * dt, f, z)
+    assert pk.duplicates == 2
+    assert pk.add(1, 0.0, 2 * dt, f, z)  # per satellite: the other one's starts are its own
+    assert pk.add(0, 2 * n * dt, 2 * dt, f, z)  # one more start: the oldest (0) is forgotten ...
+    assert pk.add(0, 0.0, 2 * dt, f, z) and pk.duplicates == 2  # ... and accepted again (forgetting 2 ms)
+    assert not pk.add(0, 4 * dt, 2 * dt, f, z) and pk.duplicates == 3  # 4 ms, still among the last SEEN
+    assert not pk.add(0, 0.0, 2 * dt, f, z) and pk.duplicates == 4  # and 0 again, just seen
+    pk.clear()
+    assert pk.add(0, 2 * dt, 2 * dt, f, z)  # clear forgets every start
