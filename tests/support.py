@@ -26,6 +26,7 @@ from services.interfaces import codec
 from services.interfaces.keys import Keys
 from services.interfaces.messages import OdsControlReply, OdsControlRequest
 from services.runtime.zenoh_bus import QueryError, ZenohOptions, make_config, query
+from services.up import die_with_parent
 
 ROOT = Path(__file__).resolve().parents[1]
 T = TypeVar("T", bound=msgspec.Struct)
@@ -190,6 +191,8 @@ class Proc:
         self.proc = subprocess.Popen(
             argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=str(ROOT),
             env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}, start_new_session=True,
+            # a test run killed (a timeout's SIGTERM, SIGKILL) takes its services with it: `up` then stops its own
+            preexec_fn=die_with_parent(os.getpid()),
         )
         threading.Thread(target=self._pump, daemon=True).start()
 
