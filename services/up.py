@@ -470,8 +470,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dashboard-nice", type=nice_flag, default=DASHBOARD_NICE, metavar="-20..19",
                    help=f"the dashboard's nice value (default {DASHBOARD_NICE}: it yields the CPU to the loops)")
     p.add_argument("--slice-us", type=int, default=DEFAULT_SLICE_US, metavar="US",
-                   help=f"normal scheduling: the time slice the 500 Hz loop threads ask for (default "
-                        f"{DEFAULT_SLICE_US}; 0 = the kernel's)")
+                   help="normal scheduling: the time slice the 500 Hz loop threads ask for (100-100000; 0 = the "
+                        "kernel's, the default)")
     p.add_argument("--time-driven", action="store_true",
                    help="the ODS and controllers tick only at their fixed phase, never early on arriving data")
     p.add_argument("--can-emulator", action="store_true",

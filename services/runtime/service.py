@@ -38,9 +38,11 @@ from services.runtime.zenoh_log import init_zenoh_log, log_session
 log = logging.getLogger("orbitemu")
 
 STATUS_PERIOD_S = 0.5
-#: The time slice a 500 Hz loop thread asks for under normal scheduling [µs] (`--slice-us`): the shortest the
-#: kernel grants; picked sooner on wake-up than the kernel's default 0.7–3 ms (docs/benchmarks.md, issue 19).
-DEFAULT_SLICE_US = 100
+#: The time slice a 500 Hz loop thread asks for under normal scheduling [µs] (`--slice-us`); 0 = the kernel's
+#: (0.7–3 ms). Not shortened by default: side by side, 100 µs did not lower the misses (one process + browser
+#: 6.7–9.0 % with it, 2.8–6.7 % without; headless within the CPU's own spread), a short slice is also taken away
+#: sooner (docs/benchmarks.md, issue 19).
+DEFAULT_SLICE_US = 0
 #: A loop at this rate or faster asks for the short slice (the recorder's and dashboard's do not).
 FAST_LOOP_HZ = 100.0
 
@@ -238,8 +240,7 @@ def add_share_args(p: argparse.ArgumentParser) -> None:
                         "(below 0 needs root or CAP_SYS_NICE; 0 = leave as started; default %(default)s)")
     p.add_argument("--slice-us", type=int, default=DEFAULT_SLICE_US, metavar="US",
                    help=f"normal scheduling: the time slice a 500 Hz loop thread asks the kernel for "
-                        f"(Linux ≥ 6.12; {SLICE_MIN_US}-{SLICE_MAX_US}, 0 = the kernel's; default "
-                        f"{DEFAULT_SLICE_US})")
+                        f"(Linux ≥ 6.12; {SLICE_MIN_US}-{SLICE_MAX_US}; 0 = the kernel's, the default)")
 
 
 def normal_share(args: argparse.Namespace, fast_loop: bool) -> list[str]:

@@ -21,7 +21,7 @@ import pytest
 from services.interfaces.messages import GainsReply, GainsRequest, PlanReply, PlanRequest, RobotState
 from services.runtime.fair_share import nice_permitted
 from services.up import NICE_ONE_PROCESS
-from tests.run.test_fair_share import kernel_takes_slices, slice_of
+from tests.run.test_fair_share import slice_of
 from tests.run.test_live_up import COLLISION_SERVICES, assert_equal_and_opposite, scenario_time, velocity_at
 from tests.support import child_pids, running_up, wait_until
 
@@ -69,13 +69,12 @@ def test_one_process_collision_physics_estop_queries_and_process_count() -> None
         assert children_of(up.proc.pid) == [pids["host"]], children_of(up.proc.pid)
         argv = Path(f"/proc/{pids['host']}/cmdline").read_bytes().split(b"\0")
         assert b"host" in argv and b"--one-process" not in argv, argv
-        # `up --nice auto`: the host's every thread at -10 where this user may (root in CI), its loop the short slice
+        # `up --nice auto`: the host's every thread at -10 where this user may (root in CI), the kernel's own slice
         host = pids["host"]
         nices = {int(Path(f"/proc/{host}/task/{t}/stat").read_text().rsplit(")", 1)[1].split()[16])
                  for t in os.listdir(f"/proc/{host}/task")}
         assert nices == {NICE_ONE_PROCESS if nice_permitted(NICE_ONE_PROCESS) else 0}, nices
-        if kernel_takes_slices():
-            assert slice_of(host) == 100_000
+        assert slice_of(host) == slice_of(os.getpid())  # the kernel's own slice: --slice-us is opt-in
         # the queryables answer from outside the process: each node's plan, a controller's gains
         for name in COLLISION_SERVICES:
             service, ident = name.split("/")
