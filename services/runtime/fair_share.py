@@ -129,6 +129,8 @@ def request_slice(slice_us: int) -> str:
     if libc.syscall(number, 0, attr, 0) != 0:
         return f"custom slice not set ({os.strerror(ctypes.get_errno())})"
     got = slice_ns()
-    if got is not None and got != slice_us * 1000:
+    if got is None:  # kernels before EEVDF (6.6) show no slice and ignore the request
+        return f"custom slice not supported by this kernel ({platform.release()}: no se.slice in /proc)"
+    if got != slice_us * 1000:
         return f"custom slice not supported by this kernel ({platform.release()}: slice stays {got / 1e3:.0f} µs)"
     return ""
