@@ -71,11 +71,12 @@ from services.interfaces.scenario import SCENARIO_DIR, list_scenarios
 from services.interfaces.tomlconfig import ConfigError
 from services.plan import DashboardPlan, load_plan
 from services.reload import PLAN_SERVICES, load_everywhere
-from services.runtime.fair_share import DASHBOARD_NICE, set_nice
+from services.runtime.fair_share import DASHBOARD_NICE
 from services.runtime.sdnotify import SdNotify
 from services.runtime.service import (
     base_parser,
     install_stop_signals,
+    normal_share,
     resolve_config,
     setup_logging,
     zenoh_options,
@@ -1183,7 +1184,7 @@ def main(argv: list[str] | None = None) -> int:
             log.error("cannot start", extra={"error": str(err).strip('"')})
             return 2
         app.start()
-        if args.nice and (problem := set_nice(args.nice)):  # after every thread is started: all of them
+        for problem in normal_share(args, fast_loop=False):  # after every thread is started: all of them
             log.warning(problem)
         port = server.get_port() if proxy is None else proxy.port
         access = server.gui.add_markdown(connected_text(proxy, len(server.get_clients())))

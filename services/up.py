@@ -36,7 +36,7 @@ from services.interfaces.keys import Keys
 from services.interfaces.messages import OdsCommand, OdsControlReply, OdsControlRequest, ServiceStatus, Time
 from services.interfaces.tomlconfig import ConfigError
 from services.plan import Overrides, RunPlan, load_plan
-from services.runtime.fair_share import DASHBOARD_NICE, nice_flag, nice_permitted
+from services.runtime.fair_share import DASHBOARD_NICE, nice_flag, nice_permitted, slice_flag
 from services.runtime.service import DEFAULT_SLICE_US, setup_logging
 from services.runtime.zenoh_bus import QueryError, ZenohBus, ZenohOptions
 
@@ -102,7 +102,10 @@ def resolve_nice(requested: int, one_process: bool, realtime: bool) -> int:
     """The nice value `up` passes to the 500 Hz process(es): auto → `NICE_ONE_PROCESS` for `--one-process` where
     permitted (logged either way), else 0; an explicit value as given (a child that may not set it says so)."""
     if realtime:
-        return 0  # SCHED_FIFO: nice values do not apply
+        if requested != NICE_AUTO:
+            log.warning("--nice ignored: with --rt-priority the loops run under SCHED_FIFO, where nice values do "
+                        "not apply")
+        return 0
     if requested != NICE_AUTO:
         return requested
     if not one_process:
@@ -469,7 +472,7 @@ def main(argv: list[str] | None = None) -> int:
                         "(root, CAP_SYS_NICE), else 0")
     p.add_argument("--dashboard-nice", type=nice_flag, default=DASHBOARD_NICE, metavar="-20..19",
                    help=f"the dashboard's nice value (default {DASHBOARD_NICE}: it yields the CPU to the loops)")
-    p.add_argument("--slice-us", type=int, default=DEFAULT_SLICE_US, metavar="US",
+    p.add_argument("--slice-us", type=slice_flag, default=DEFAULT_SLICE_US, metavar="US",
                    help="normal scheduling: the time slice the 500 Hz loop threads ask for (100-100000; 0 = the "
                         "kernel's, the default)")
     p.add_argument("--time-driven", action="store_true",

@@ -31,7 +31,7 @@ _SCHED_SETATTR = {"x86_64": 314, "aarch64": 274, "armv7l": 380, "riscv64": 274}
 AUTOGROUP = Path("/proc/sys/kernel/sched_autogroup_enabled")
 #: The dashboard's default nice value: the operator's view yields the CPU to the 500 Hz loops on the same machine
 #: (raising a nice value needs no privilege). Measured with a browser on the same 2-core machine
-#: (docs/benchmarks.md, issue 19): the dashboard's CPU 26 → 16 % of a core, the loops' misses down with it.
+#: (docs/benchmarks.md, issue 19): the one-process loop's misses 11–15 % → 4–7 %; the scene then runs at 17–24 Hz.
 DASHBOARD_NICE = 10
 
 
@@ -48,6 +48,17 @@ def nice_flag(text: str) -> int:
         return nice_arg(int(text))
     except ValueError as err:
         raise argparse.ArgumentTypeError(f"{text!r}: expected a nice value -20..19") from err
+
+
+def slice_flag(text: str) -> int:
+    """argparse type of a `--slice-us` flag: 0 (the kernel's slice) or SLICE_MIN_US..SLICE_MAX_US."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value != 0 and not SLICE_MIN_US <= value <= SLICE_MAX_US:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected 0 or a slice of {SLICE_MIN_US}-{SLICE_MAX_US} µs")
+    return value
 
 
 def autogroups_on() -> bool:

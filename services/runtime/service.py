@@ -29,7 +29,7 @@ from services.interfaces.keys import Keys
 from services.interfaces.messages import ServiceStatus, Time
 from services.interfaces.tomlconfig import ConfigError, load
 from services.runtime.bus import Bus, Inbox, Latest, Received
-from services.runtime.fair_share import SLICE_MAX_US, SLICE_MIN_US, nice_flag, request_slice, set_nice
+from services.runtime.fair_share import SLICE_MAX_US, SLICE_MIN_US, nice_flag, request_slice, set_nice, slice_flag
 from services.runtime.loop import FixedRateLoop, LoopStats
 from services.runtime.sdnotify import SdNotify
 from services.runtime.zenoh_bus import ZenohBus, ZenohOptions, add_zenoh_args, options_from_args
@@ -238,7 +238,7 @@ def add_share_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--nice", type=nice_flag, default=0, metavar="-20..19",
                    help="normal scheduling: this process's nice value, for its threads and its session's autogroup "
                         "(below 0 needs root or CAP_SYS_NICE; 0 = leave as started; default %(default)s)")
-    p.add_argument("--slice-us", type=int, default=DEFAULT_SLICE_US, metavar="US",
+    p.add_argument("--slice-us", type=slice_flag, default=DEFAULT_SLICE_US, metavar="US",
                    help=f"normal scheduling: the time slice a 500 Hz loop thread asks the kernel for "
                         f"(Linux ≥ 6.12; {SLICE_MIN_US}-{SLICE_MAX_US}; 0 = the kernel's, the default)")
 
@@ -249,7 +249,9 @@ def normal_share(args: argparse.Namespace, fast_loop: bool) -> list[str]:
     problems = []
     if args.nice and (msg := set_nice(args.nice)):
         problems.append(msg)
-    if fast_loop and (msg := request_slice(args.slice_us)):
+    if not fast_loop and args.slice_us:
+        problems.append(f"--slice-us {args.slice_us} ignored: it is for 500 Hz loops, this one runs slower")
+    elif fast_loop and (msg := request_slice(args.slice_us)):
         problems.append(msg)
     return problems
 

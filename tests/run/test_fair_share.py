@@ -15,7 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from services.runtime.fair_share import autogroups_on, nice_flag, request_slice
+from services.runtime.fair_share import autogroups_on, nice_flag, request_slice, slice_flag
+from services.runtime.service import normal_share
 from services.up import NICE_AUTO, NICE_ONE_PROCESS, resolve_nice, up_nice_arg
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -73,6 +74,17 @@ def test_the_flags_take_nice_values_and_auto() -> None:
         with pytest.raises(argparse.ArgumentTypeError, match=r"expected a nice value -20\.\.19"):
             nice_flag(bad)
     assert up_nice_arg("auto") == NICE_AUTO and up_nice_arg("-3") == -3
+    assert slice_flag("0") == 0 and slice_flag("100") == 100 and slice_flag("100000") == 100_000
+    for bad in ("99", "100001", "-1", "x", ""):
+        with pytest.raises(argparse.ArgumentTypeError, match="expected 0 or a slice of 100-100000"):
+            slice_flag(bad)
+
+
+def test_a_slice_for_a_slow_loop_is_reported_not_silently_dropped() -> None:
+    args = argparse.Namespace(nice=0, slice_us=200)
+    assert normal_share(args, fast_loop=False) == [
+        "--slice-us 200 ignored: it is for 500 Hz loops, this one runs slower"]
+    assert normal_share(argparse.Namespace(nice=0, slice_us=0), fast_loop=False) == []
 
 
 def test_a_raised_nice_value_reaches_every_thread_and_the_session() -> None:
@@ -108,7 +120,8 @@ def test_the_loop_thread_gets_its_slice_and_stays_normal() -> None:
 
 def test_up_nice_auto_raises_only_the_one_process_host_and_only_where_permitted() -> None:
     assert resolve_nice(5, one_process=False, realtime=False) == 5  # explicit values pass
-    assert resolve_nice(-3, one_process=True, realtime=True) == 0  # SCHED_FIFO: nice does not apply
+    assert resolve_nice(-3, one_process=True, realtime=True) == 0  # SCHED_FIFO: nice does not apply (warned)
+    assert resolve_nice(NICE_AUTO, one_process=True, realtime=True) == 0
     assert resolve_nice(NICE_AUTO, one_process=False, realtime=False) == 0  # five sessions would starve a browser
     code = ("from services.up import NICE_AUTO, resolve_nice; from services.runtime.service import setup_logging; "
             "setup_logging('supervisor', 'up', 'info'); print('resolved', resolve_nice(NICE_AUTO, True, False))")
