@@ -1,12 +1,15 @@
 """The lab's Zenoh access control, as data: who may put, declare or answer what (docs/deploy.md).
 
 Enforced by Zenoh itself in every receiving session (ingress), so every process carries the same block:
-- only `ods` puts satellite states and answers `ods/control`;
-- only `controller-R` puts robot R's state and target and answers its gains;
+- only `ods` puts satellite states and thrusts and answers `ods/control`;
+- only `controller-R` puts robot R's state and target and answers its gains and its approach;
 - only `ftsensor-S` puts sensor S's raw wrench and the processed wrench of its satellite, and answers its
   commands;
-- only operator identities (`dashboard`, `operator` = `orbitemu ctl`) put the e-stop and send gains, scenario
-  control and sensor command queries;
+- every node answers its own `plan/{service}/{id}` (which scenario it runs; scenario loads);
+- the nodes that follow the e-stop (`ods`, every `controller-R`) answer `estop/latched` and ask it when they
+  start (a node restarted during an e-stop comes up latched: services/estop_latch.py);
+- only operator identities (`dashboard`, `operator` = `orbitemu ctl`) put the e-stop and send gains, approach,
+  scenario control, scenario load and sensor command queries;
 - everyone may subscribe (and watch liveliness); each identity announces only its own liveliness and status;
 - `control-host` (the control computer's one-process unit, `orbitemu host --only controller --only ftsensor`:
   one session, so one identity) holds exactly the union of every `controller-R`'s and `ftsensor-S`'s grants.
@@ -28,12 +31,16 @@ def _rule(rid: str, messages: list[str], keys: list[str], flows: list[str] | Non
     return {"id": rid, "permission": "allow", "flows": flows or ["ingress"], "messages": messages, "key_exprs": keys}
 
 
-def _owns(rid: str, service: str, ident: str, puts: list[str], answers: list[str], p: str) -> list[dict[str, object]]:
-    """An identity's own keys: its puts, its queryables and replies, its liveliness token and status."""
+def _owns(rid: str, service: str, ident: str, puts: list[str], answers: list[str], p: str,
+          asks: list[str] | None = None) -> list[dict[str, object]]:
+    """An identity's own keys: its puts, its queryables and replies (its own `plan/{service}/{id}` always, when it
+    answers anything), the queries it sends, its liveliness token and status."""
     rules = [_rule(rid + "-put", ["put"], [*puts, f"{p}/status/{service}/{ident}"]),
              _rule(rid + "-alive", ["liveliness_token"], [f"{p}/alive/{service}/{ident}"])]
     if answers:
-        rules.append(_rule(rid + "-answer", ["declare_queryable", "reply"], answers))
+        rules.append(_rule(rid + "-answer", ["declare_queryable", "reply"], [*answers, f"{p}/plan/{service}/{ident}"]))
+    if asks:
+        rules.append(_rule(rid + "-ask", ["query"], asks))
     return rules
 
 
@@ -48,17 +55,21 @@ def lab_acl(robot_sat_sensor: list[tuple[str, str, str]], prefix: str = "emu") -
     policies: list[dict[str, object]] = [{"id": "everyone", "rules": ["egress-all", "subscribe"],
                                           "subjects": ["anyone"]}]
 
-    def grant(name: str, service: str, ident: str, puts: list[str], answers: list[str]) -> None:
-        own = _owns(name, service, ident, puts, answers, p)
+    def grant(name: str, service: str, ident: str, puts: list[str], answers: list[str],
+              asks: list[str] | None = None) -> None:
+        own = _owns(name, service, ident, puts, answers, p, asks)
         rules.extend(own)
         subjects.append({"id": name, "cert_common_names": [name]})
         policies.append({"id": name, "rules": [r["id"] for r in own], "subjects": [name]})
 
-    grant("ods", "ods", "ods", [f"{p}/sat/{sat}/state" for _, sat, _ in robot_sat_sensor], [f"{p}/ods/control"])
+    latch = f"{p}/estop/latched"  # the e-stop followers answer it and ask it when they start
+    sats = [sat for _, sat, _ in robot_sat_sensor]
+    grant("ods", "ods", "ods", [f"{p}/sat/{sat}/{what}" for sat in sats for what in ("state", "thrust")],
+          [f"{p}/ods/control", latch], [latch])
     grant("recorder", "recorder", "recorder", [], [])
     for robot, _, _ in robot_sat_sensor:
         grant(f"controller-{robot}", "controller", robot, [f"{p}/robot/{robot}/state", f"{p}/robot/{robot}/target"],
-              [f"{p}/robot/{robot}/gains"])
+              [f"{p}/robot/{robot}/gains", f"{p}/robot/{robot}/approach", latch], [latch])
     for _, sat, sensor in robot_sat_sensor:
         grant(f"ftsensor-{sensor}", "ftsensor", sensor, [f"{p}/ft/{sensor}/raw", f"{p}/sat/{sat}/wrench"],
               [f"{p}/ft/{sensor}/command"])
@@ -68,7 +79,8 @@ def lab_acl(robot_sat_sensor: list[tuple[str, str, str]], prefix: str = "emu") -
     policies.append({"id": CONTROL_HOST, "rules": hosted, "subjects": [CONTROL_HOST]})
     operate = [
         _rule("operate-put", ["put"], [f"{p}/estop", f"{p}/status/dashboard/dashboard"]),
-        _rule("operate-query", ["query"], [f"{p}/ods/control", f"{p}/robot/*/gains", f"{p}/ft/*/command"]),
+        _rule("operate-query", ["query"], [f"{p}/ods/control", f"{p}/robot/*/gains", f"{p}/robot/*/approach",
+                                           f"{p}/ft/*/command", f"{p}/plan/*/*"]),
         _rule("operate-alive", ["liveliness_token"], [f"{p}/alive/dashboard/dashboard", f"{p}/alive/ctl/*"]),
     ]
     rules.extend(operate)

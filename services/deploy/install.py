@@ -357,7 +357,28 @@ def check(machine: str, prefix: Path, report: Report, reach: bool = True, one_pr
                     report.add("warn" if why else "ok", f"{name}: {ep} " + (
                         f"unreachable ({why}): is the other computer up and its target started?" if why else
                         "reachable"))
+    report.add(*_access_control_hint(prefix / "etc/orbitemu/zenoh" / m.zenoh, DEPLOY / "zenoh" / m.zenoh))
     report.add(*_clock_hint())
+
+
+def _access_control_hint(installed: Path, shipped: Path) -> tuple[str, str]:
+    """Does the machine's Zenoh file carry the access control this version ships? An install keeps a Zenoh file
+    edited here, rules included, and rules of an older version refuse queries the services make now (before the
+    rules named them, a real arm's approach, scenario loads and a restarted node's e-stop recall were refused)."""
+    import json
+
+    import zenoh
+
+    try:
+        mine = json.loads(zenoh.Config.from_file(str(installed)).get_json("access_control"))
+        ours = json.loads(zenoh.Config.from_file(str(shipped)).get_json("access_control"))
+    except Exception as err:  # zenoh's own parse error; the endpoint check above names the file's problem
+        return "warn", f"{installed}: access control not compared ({err})"
+    if mine == ours:
+        return "ok", f"{installed}: access control is this version's lab rules"
+    return "warn", (f"{installed}: access control differs from this version's rules ({shipped.name}, "
+                    f"installed beside it as {installed.name}.new when the file was edited here): queries the "
+                    "services make may be refused; merge them (services/deploy/acl.py names who may do what)")
 
 
 def _clock_hint() -> tuple[str, str]:

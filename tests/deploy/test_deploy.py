@@ -192,8 +192,9 @@ def test_access_control_is_the_lab_rule_set_everywhere() -> None:
 
 
 def test_acl_grants_exactly_the_issue_rules() -> None:
-    """Who may put what, read from the rule set: sat states only ods; robot R only controller-R; sensor S's raw
-    and processed wrench only ftsensor-S; e-stop and the command queries only operators."""
+    """Who may put what, read from the rule set: sat states and thrusts only ods; robot R only controller-R;
+    sensor S's raw and processed wrench only ftsensor-S; each node its own scenario queryable; the e-stop latch
+    the nodes that follow the e-stop; e-stop and the command queries only operators."""
     acl = lab_acl([("robot_1", "sat1", "ft_1"), ("robot_2", "sat2", "ft_2")])
     rules = {r["id"]: r for r in acl["rules"]}  # type: ignore[union-attr,index]
     grants: dict[str, set[tuple[str, str]]] = {}
@@ -207,8 +208,16 @@ def test_acl_grants_exactly_the_issue_rules() -> None:
     def who(msg: str, key: str) -> set[str]:
         return {s for s, g in grants.items() if (msg, key) in g}
 
-    assert who("put", "emu/sat/sat1/state") == {"ods"}
+    assert who("put", "emu/sat/sat1/state") == who("put", "emu/sat/sat2/thrust") == {"ods"}
     assert who("declare_queryable", "emu/ods/control") == {"ods"}
+    # every node answers its own scenario queryable; robot R's approach only its controller
+    assert who("declare_queryable", "emu/plan/ods/ods") == {"ods"}
+    assert who("declare_queryable", "emu/plan/controller/robot_1") == {"controller-robot_1", "control-host"}
+    assert who("declare_queryable", "emu/plan/ftsensor/ft_2") == {"ftsensor-ft_2", "control-host"}
+    assert who("declare_queryable", "emu/robot/robot_2/approach") == {"controller-robot_2", "control-host"}
+    # the e-stop followers answer the latch and ask it when they start; nobody else does either
+    followers = {"ods", "controller-robot_1", "controller-robot_2", "control-host"}
+    assert who("declare_queryable", "emu/estop/latched") == who("query", "emu/estop/latched") == followers
     # (control-host: the control computer's four nodes in one process, one session = one identity)
     assert who("put", "emu/robot/robot_2/target") == {"controller-robot_2", "control-host"}
     assert who("put", "emu/robot/robot_1/state") == {"controller-robot_1", "control-host"}
@@ -217,6 +226,7 @@ def test_acl_grants_exactly_the_issue_rules() -> None:
     assert grants["control-host"] == hosted  # exactly the union of the four: no sat state, no e-stop, no control
     assert who("put", "emu/estop") == {"operators"}
     assert who("query", "emu/ods/control") == who("query", "emu/robot/*/gains") == {"operators"}
+    assert who("query", "emu/robot/*/approach") == who("query", "emu/plan/*/*") == {"operators"}
     assert who("declare_subscriber", "emu/**") == {"anyone"}
     subjects = {s["id"]: s for s in acl["subjects"]}  # type: ignore[union-attr,index]
     assert subjects["operators"]["cert_common_names"] == ["dashboard", "operator"]
@@ -355,6 +365,13 @@ def test_check_passes_on_a_good_install_and_names_each_problem(tmp_path: Path, c
         r = Report()
         check(machine, p, r, reach=False)
         assert not r.failed, [x for x in r.lines if x[0] == "FAIL"]
+        assert any(lv == "ok" and "access control is this version's lab rules" in t for lv, t in r.lines), r.lines
+    # rules of an older version kept in an edited file: named (they refused the approach and the e-stop recall)
+    zen = p / "etc/orbitemu/zenoh/simulator-pc.json5"
+    zen.write_text(zen.read_text().replace('"emu/robot/robot_1/approach",', "", 1))
+    r = Report()
+    check("simulator", p, r, reach=False)
+    assert any(lv == "warn" and "access control differs" in t for lv, t in r.lines), r.lines
     tls = p / "etc/orbitemu/tls"
     shutil.copyfile(tls / "ods.crt", tls / "recorder.crt")
     (tls / "dashboard.key").unlink()

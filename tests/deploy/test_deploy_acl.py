@@ -2,11 +2,14 @@
 real sessions with the installed machine files and real lab certificates. A receiver (controller robot_1's
 identity) hears the ODS's satellite state and the operator's e-stop, and nothing of the same keys from a valid
 certificate of another identity (sensor ft_1's); only the operator's scenario query is answered; a session
-without a certificate does not connect at all. The full two-computer version is tests/deploy/test_two_host.py."""
+without a certificate does not connect at all. Every queryable the services declare answers the identities
+that use it — the operator's approach and scenario-load queries, the nodes' e-stop latch recall — and nobody
+else. The full two-computer version is tests/deploy/test_two_host.py."""
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -23,7 +26,13 @@ pytestmark = pytest.mark.live
 SIM, CTL = "127.0.0.2", "127.0.0.3"
 
 
-def test_zenoh_enforces_the_lab_rules(tmp_path: Path) -> None:
+Session = Callable[[str, str, str], zenoh.Session]
+
+
+@pytest.fixture
+def lab(tmp_path: Path) -> tuple[Session, str]:
+    """Both machines installed with the lab's certificates; a session factory (identity, machine, listen) whose
+    sessions all connect to one hub endpoint (returned too: the first session listens on it)."""
     cdir = tmp_path / "certs"
     certs.make_lab_certs(cdir, certs.lab_identities(["robot_1", "robot_2"], ["ft_1", "ft_2"], SIM, CTL))
     prefix = tmp_path / "root"
@@ -31,14 +40,20 @@ def test_zenoh_enforces_the_lab_rules(tmp_path: Path) -> None:
         install(machine, prefix, SIM, CTL, cdir, str(ROOT / ".venv/bin/python"), ROOT, "default", Report(),
                 warm=False)
     etc = prefix / "etc/orbitemu"
-    port = free_port()
-    hub = f"tls/{CTL}:{port}"
+    hub = f"tls/{CTL}:{free_port()}"
 
     def session(identity: str, machine: str, listen: str) -> zenoh.Session:
         f = etc / "zenoh" / ("control-pc.json5" if machine == "control" else "simulator-pc.json5")
         return zenoh.open(make_config(ZenohOptions(
             config_file=str(f), listen=(listen,), connect=(hub,) if listen != hub else (f"tls/{SIM}:{free_port()}",),
             tls_certificate=str(etc / f"tls/{identity}.crt"), tls_private_key=str(etc / f"tls/{identity}.key"))))
+
+    return session, hub
+
+
+def test_zenoh_enforces_the_lab_rules(lab: tuple[Session, str]) -> None:
+    session, hub = lab
+    port = int(hub.rsplit(":", 1)[1])
 
     got: list[tuple[str, bytes]] = []
     sessions: list[zenoh.Session] = []
@@ -81,6 +96,73 @@ def test_zenoh_enforces_the_lab_rules(tmp_path: Path) -> None:
         with zenoh.open(make_config(ZenohOptions(listen=("tcp/127.0.0.1:0",), connect=(f"tcp/{CTL}:{port}",)))) as x:
             time.sleep(1.0)  # no event marks a refusal on the refused side: give it a second to (not) connect
             assert list(x.info.peers_zid()) == []
+    finally:
+        for s in sessions:
+            s.close()
+
+
+def test_every_queryable_answers_who_uses_it_and_nobody_else(lab: tuple[Session, str]) -> None:
+    """The services' own queries under the shipped rules (they were refused: the operator's approach of a real arm,
+    the scenario load on every node, a restarted node's e-stop recall; the ODS's thrusts were dropped). Each
+    answer names who gave it; sensor ft_1's valid certificate declares the same queryables and asks the same."""
+    session, hub = lab
+    sessions: list[zenoh.Session] = []
+    try:
+        ctl1 = session("controller-robot_1", "control", hub)
+        sessions.append(ctl1)
+        ods = session("ods", "simulator", f"tls/{SIM}:0")
+        ctl2 = session("controller-robot_2", "control", f"tls/{CTL}:0")
+        sensor = session("ftsensor-ft_1", "control", f"tls/{CTL}:0")
+        dash = session("dashboard", "simulator", f"tls/{SIM}:0")
+        sessions += [ods, ctl2, sensor, dash]
+        heard: list[tuple[str, bytes]] = []
+        dash.declare_subscriber("emu/sat/*/thrust", lambda s: heard.append((str(s.key_expr), s.payload.to_bytes())))
+
+        def answers(name: str) -> Callable[[zenoh.Query], None]:
+            return lambda q: q.reply(q.key_expr, name.encode())
+
+        served = {ctl1: ("controller-robot_1", ["emu/robot/robot_1/approach", "emu/plan/controller/robot_1",
+                                                 "emu/estop/latched"]),
+                  ods: ("ods", ["emu/plan/ods/ods", "emu/estop/latched"]),
+                  sensor: ("ftsensor-ft_1", ["emu/plan/ftsensor/ft_1", "emu/robot/robot_1/approach",
+                                             "emu/plan/controller/robot_1", "emu/estop/latched"])}
+        for s, (name, keys) in served.items():
+            for k in keys:
+                s.declare_queryable(k, answers(name))
+        wait_until(lambda: all(len(list(s.info.peers_zid())) >= 4 for s in sessions), 20, "the full mesh")
+
+        def ask(s: zenoh.Session, key: str) -> list[bytes]:
+            """Who answers: every matching queryable of another session (as the e-stop recall asks)."""
+            return sorted(r.ok.payload.to_bytes() for r in s.get(
+                key, timeout=1.5, target=zenoh.QueryTarget.ALL, allowed_destination=zenoh.Locality.REMOTE,
+                consolidation=zenoh.ConsolidationMode.NONE)
+                if r.ok is not None)
+
+        # the permitted answers first (declarations reach every peer in flight; this waits for them); the
+        # sensor's queryables on the same keys are never among them
+        wait_until(lambda: ask(dash, "emu/robot/robot_1/approach") == [b"controller-robot_1"], 10,
+                   "the operator's approach query answered by controller robot_1 alone")
+        assert ask(dash, "emu/plan/controller/robot_1") == [b"controller-robot_1"]
+        assert ask(dash, "emu/plan/ods/ods") == [b"ods"]
+        assert ask(dash, "emu/plan/ftsensor/ft_1") == [b"ftsensor-ft_1"]
+        # a node (re)starting asks every peer for the latch: the ODS's and the controller's answers, not the sensor's
+        assert ask(ctl2, "emu/estop/latched") == [b"controller-robot_1", b"ods"]
+        assert ask(ods, "emu/estop/latched") == [b"controller-robot_1"]
+        # a non-operator's queries reach no one, a non-follower's latch question neither
+        assert ask(sensor, "emu/estop/latched") == []
+        assert ask(sensor, "emu/robot/robot_1/approach") == []
+        assert ask(ctl2, "emu/plan/controller/robot_1") == []
+        assert ask(ctl2, "emu/robot/robot_1/approach") == []
+        # the ODS's thrust reaches the dashboard, a sensor's put on the same key does not
+        pubs = {n: s.declare_publisher("emu/sat/sat1/thrust") for n, s in (("ods", ods), ("ftsensor-ft_1", sensor))}
+        wait_until(lambda: all(p.matching_status.matching for p in pubs.values()), 10, "the thrust subscription")
+        for _ in range(20):
+            for n, p in pubs.items():
+                p.put(n.encode())
+            time.sleep(0.02)
+        wait_until(lambda: ("emu/sat/sat1/thrust", b"ods") in heard, 10, "the ODS's thrust")
+        time.sleep(0.2)
+        assert ("emu/sat/sat1/thrust", b"ftsensor-ft_1") not in heard
     finally:
         for s in sessions:
             s.close()
