@@ -3,10 +3,11 @@
 What and why: `emu/estop` is a plain publication (the dashboard re-publishes a latched e-stop every 0.5 s; `orbitemu
 ctl estop` sends it three times and exits). A controller or ODS (re)started while the e-stop is engaged would
 otherwise track — or start a scenario — until the next re-publish, or for ever after a `ctl estop`. So every node that
-follows the e-stop (ODS, controllers, dashboard) answers `emu/estop/latched` with the newest `EStop` it received,
-and a starting service asks before its loop runs (`recall_estop`): the newest answer by time stamp decides (a peer
-that missed a release answers with the older engage; the release is newer). No answer (nobody up yet): nothing is
-known, the live subscription decides from then on.
+follows the e-stop (ODS, controllers) answers `emu/estop/latched` with the newest `EStop` it received,
+and a starting service asks before its loop runs (`recall_estop`): every peer's answer is kept (not Zenoh's default
+of one per key) and the newest by time stamp decides (a peer that missed a release answers with the older engage;
+the release is newer). No answer (nobody up yet): nothing is known, the live subscription decides from then on. (The
+dashboard re-publishes instead of answering.)
 """
 
 from __future__ import annotations

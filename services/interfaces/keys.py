@@ -87,8 +87,8 @@ class Keys:
 
     @property
     def estop_latched(self) -> str:
-        """Queryable: the newest e-stop / release a node has seen (late joiners recall the latch: ods, controller,
-        dashboard)."""
+        """Queryable: the newest e-stop / release a node has seen (late joiners recall the latch: ods,
+        controller)."""
         return f"{self.prefix}/estop/latched"
 
     def alive(self, service: str, ident: str) -> str:

@@ -438,11 +438,13 @@ class QueryError(RuntimeError):
 def query(session: zenoh.Session, key: str, req: msgspec.Struct, reply_type: type[T], timeout_s: float,
           every_peer: bool = False) -> list[T]:
     """One Zenoh get with a typed request; returns typed replies or raises `QueryError`. `every_peer`: every
-    remote queryable answers (target ALL, remote only) instead of the best matching one."""
+    remote queryable answers (target ALL, remote only) instead of the best matching one, and every answer is kept:
+    they all reply on the same key, and Zenoh's default consolidation would keep one of them (of its choosing)."""
     out: list[T] = []
     errors: list[str] = []
     extra: dict[str, Any] = (
-        {"target": zenoh.QueryTarget.ALL, "allowed_destination": zenoh.Locality.REMOTE} if every_peer else {}
+        {"target": zenoh.QueryTarget.ALL, "allowed_destination": zenoh.Locality.REMOTE,
+         "consolidation": zenoh.ConsolidationMode.NONE} if every_peer else {}
     )
     for r in session.get(key, payload=codec.encode(req), timeout=timeout_s, **extra):
         if r.ok is not None:

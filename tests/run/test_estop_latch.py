@@ -15,7 +15,7 @@ import pytest
 
 from services.controller.backends.sim import SimRobot
 from services.controller.node import ControllerNode
-from services.estop_latch import newest, recall_estop
+from services.estop_latch import newest, recall_estop, serve_estop_latch
 from services.interfaces.keys import Keys
 from services.interfaces.messages import EStop, Time
 from services.ods.node import OdsNode
@@ -93,3 +93,42 @@ def test_the_newest_message_decides() -> None:
     release = EStop(timestamp=Time.from_ns(2_000), engaged=False)
     assert newest(engage, None, release) is release
     assert newest(None, None) is None
+
+
+@pytest.mark.parametrize("newest_engaged", [True, False])
+def test_every_peers_answer_reaches_the_recall(newest_engaged: bool) -> None:
+    """Two running nodes disagree (one missed the last e-stop message): both answers arrive — they reply on the
+    same key, and Zenoh's default consolidation kept only one of them, of its choosing — and the newer decides,
+    whichever of the two holds it and whichever answers first."""
+    keys = Keys()
+    port = free_port()
+    older = EStop(timestamp=Time.from_ns(1_000_000), engaged=not newest_engaged, source="test")
+    newer = EStop(timestamp=Time.from_ns(2_000_000), engaged=newest_engaged, source="test")
+    stop = threading.Event()
+    peers = [ZenohBus(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), keys, "ods", "ods", watch_liveliness=False),
+             ZenohBus(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",)), keys, "controller", "robot_1",
+                      watch_liveliness=False)]
+    for bus, (service, ident), msg in zip(peers, (("ods", "ods"), ("controller", "robot_1")), (newer, older),
+                                          strict=True):
+        serve_estop_latch(bus, keys, service, ident, lambda m=msg: m)
+        bus.announce()
+
+    def serve() -> None:  # the nodes' threads: the one holding the newer message answers later than the other
+        while not stop.is_set():
+            peers[1].poll_queries()
+            time.sleep(0.02)
+            peers[0].poll_queries()
+
+    server = threading.Thread(target=serve, daemon=True)
+    asker = ZenohBus(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",)), keys, "controller", "robot_2")
+    try:
+        server.start()
+        wait_until(lambda: {("ods", "ods"), ("controller", "robot_1")} <= asker.alive_peers(), 10.0,
+                   "both peers' tokens")
+        got = recall_estop(asker, keys, timeout_s=3.0)
+        assert got == newer, got
+    finally:
+        stop.set()
+        server.join(5.0)
+        for b in (asker, *peers):
+            b.close()
