@@ -16,6 +16,8 @@ mutual TLS between all processes and Zenoh access control in every one.
   the intruder's own for each unanswered query, Zenoh's access-control trace in the process that receives its
   sat-state and e-stop puts and robot_1's gains query (the control host, or controller robot_1 per node);
 - that process is restarted (without the trace): it comes back holding and its robots settle;
+- the operator's queries of the nodes across the machines are answered: robot_1's approach status, and a scenario
+  load into every node of both computers (check, then load);
 - the collision scenario runs; mid-run the link is cut for 1 s: both controllers hold within 0.5 s, the ODS
   pauses, nothing crashes; after the link returns the run stays paused until the operator resumes;
 - the recording on the simulator host holds every key of both hosts, shows the gap and loses nothing else,
@@ -235,6 +237,13 @@ def test_two_hosts_mutual_tls_access_control_link_cut(tmp_path: Path, control: s
         lab.restart("control", traced)  # without the trace; a restarted controller comes up holding
         lab.wait_alive(obs, SERVICES)
         wait_until(lambda: all(settled(r) for r in ROBOTS), 60, "both robots settled after the restart")
+        # the operator's own queries across the machines, under the access control (they were refused): a real
+        # arm's approach (its status here) and a scenario load into every node of both computers
+        assert '"ok": true' in lab.ctl_ok("approach", "robot_1", "--status")
+        loaded = lab.ctl_ok("load", "collision")
+        assert all(f"  {s}: collision@" in loaded for s in SERVICES if not s.startswith(("recorder", "dashboard"))), \
+            loaded
+        wait_until(lambda: all(settled(r) for r in ROBOTS), 60, "both robots settled after the load")
 
         # ---- the collision scenario, with the link cut mid-run -------------------------------------------
         lab.ctl_ok("start")
