@@ -1,10 +1,12 @@
 """The lab's Zenoh access control, as data: who may put, declare or answer what (docs/deploy.md).
 
 Enforced by Zenoh itself in every receiving session (ingress), so every process carries the same block:
-- only `ods` puts satellite states and thrusts and answers `ods/control`;
+- only `ods` puts satellite states and thrusts (of every satellite, whatever a scenario names it) and answers
+  `ods/control`;
 - only `controller-R` puts robot R's state and target and answers its gains and its approach;
-- only `ftsensor-S` puts sensor S's raw wrench and the processed wrench of its satellite, and answers its
-  commands;
+- only `ftsensor-S` puts sensor S's raw wrench and the processed wrench of its satellite (the satellite given
+  here: a scenario that mounts S on another one needs the rule extended; `deploy check` names such scenarios), and
+  answers its commands;
 - every node answers its own `plan/{service}/{id}` (which scenario it runs; scenario loads);
 - the nodes that follow the e-stop (`ods`, every `controller-R`) answer `estop/latched` and ask it when they
   start (a node restarted during an e-stop comes up latched: services/estop_latch.py);
@@ -19,7 +21,10 @@ The shipped `deploy/zenoh/*.json5` hold this block verbatim; a test checks they 
 
 from __future__ import annotations
 
+from typing import Any
+
 from services.deploy.certs import OPERATORS
+from services.runtime.bus import key_matches
 
 #: The identity of the control computer's one-process unit (`orbitemu-control-host.service`).
 CONTROL_HOST = "control-host"
@@ -63,9 +68,8 @@ def lab_acl(robot_sat_sensor: list[tuple[str, str, str]], prefix: str = "emu") -
         policies.append({"id": name, "rules": [r["id"] for r in own], "subjects": [name]})
 
     latch = f"{p}/estop/latched"  # the e-stop followers answer it and ask it when they start
-    sats = [sat for _, sat, _ in robot_sat_sensor]
-    grant("ods", "ods", "ods", [f"{p}/sat/{sat}/{what}" for sat in sats for what in ("state", "thrust")],
-          [f"{p}/ods/control", latch], [latch])
+    # every satellite a scenario names is the ODS's, whatever the scenario calls it (rendezvous: target, chaser)
+    grant("ods", "ods", "ods", [f"{p}/sat/*/state", f"{p}/sat/*/thrust"], [f"{p}/ods/control", latch], [latch])
     grant("recorder", "recorder", "recorder", [], [])
     for robot, _, _ in robot_sat_sensor:
         grant(f"controller-{robot}", "controller", robot, [f"{p}/robot/{robot}/state", f"{p}/robot/{robot}/target"],
@@ -88,3 +92,24 @@ def lab_acl(robot_sat_sensor: list[tuple[str, str, str]], prefix: str = "emu") -
     policies.append({"id": "operators", "rules": [r["id"] for r in operate], "subjects": ["operators"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
+
+
+def allows(acl: dict[str, object], identity: str, message: str, key: str) -> bool:
+    """Whether the rule set lets `identity` (a certificate common name) send `message` on the concrete `key`, as a
+    receiving session checks it (ingress)."""
+    def items(d: object, name: str) -> list[Any]:  # (Zenoh writes the fields a file leaves out as null)
+        return list((d.get(name) if isinstance(d, dict) else None) or [])
+
+    # a subject without common names matches every identity (the "anyone" of the shipped rules)
+    subjects = {str(s.get("id")) for s in items(acl, "subjects")
+                if isinstance(s, dict) and (s.get("cert_common_names") is None or identity in s["cert_common_names"])}
+    rules = {str(r.get("id")): r for r in items(acl, "rules") if isinstance(r, dict)}
+    for pol in items(acl, "policies"):
+        if not subjects & set(items(pol, "subjects")):
+            continue
+        for rid in items(pol, "rules"):
+            r = rules.get(rid, {})
+            if ("ingress" in items(r, "flows") and r.get("permission") == "allow" and message in items(r, "messages")
+                    and any(key_matches(k, key) for k in items(r, "key_exprs"))):
+                return True
+    return False

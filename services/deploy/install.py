@@ -169,7 +169,9 @@ def install(machine: str, prefix: Path, simulator: str, control: str, certs_dir:
     for d in (etc / "zenoh", etc / "tls", prefix / UNIT_DIR, prefix / "opt/orbitemu/bin",
               prefix / "var/lib/orbitemu/runs", prefix / "var/cache/orbitemu"):
         d.mkdir(parents=True, exist_ok=True)
-    _write(prefix / "opt/orbitemu/bin/orbitemu", launcher_text(python, source), report, 0o755)
+    launcher = prefix / "opt/orbitemu/bin/orbitemu"
+    _write(launcher, launcher_text(python, source), report, 0o755)
+    report.add(*_protect_home_hint(launcher, installed_at_root=prefix.resolve() == Path("/")))
     for unit in m.units:
         _write(prefix / UNIT_DIR / unit, prefixed(prefix, (DEPLOY / "systemd" / unit).read_text()), report)
     for name in m.configs:
@@ -291,6 +293,7 @@ def check(machine: str, prefix: Path, report: Report, reach: bool = True, one_pr
     from services.runtime.zenoh_bus import ZenohOptions, config_endpoints, make_config
 
     m = machine_spec(machine, one_process)
+    scenarios: list[str] = []  # the ones the services are configured with
     units = [prefix / UNIT_DIR / u for u in m.units]
     missing = [u for u in units if not u.exists()]
     for u in missing:
@@ -300,6 +303,8 @@ def check(machine: str, prefix: Path, report: Report, reach: bool = True, one_pr
         report.add("ok" if clean else "FAIL", "systemd-analyze verify: " + ("clean" if clean else out))
     launcher = prefix / "opt/orbitemu/bin/orbitemu"
     report.add("ok" if os.access(launcher, os.X_OK) else "FAIL", f"{launcher} executable")
+    if launcher.exists():
+        report.add(*_protect_home_hint(launcher, installed_at_root=prefix.resolve() == Path("/")))
     tls = prefix / "etc/orbitemu/tls"
     ca = tls / "ca.crt"
     if not ca.exists():
@@ -324,6 +329,7 @@ def check(machine: str, prefix: Path, report: Report, reach: bool = True, one_pr
         try:
             cfg = load(path, ServiceConfig)
             load_plan(cfg.scenario, cfg.lab)  # the scenario and the lab as the service will compile them
+            scenarios.append(str(cfg.scenario))
             opts = ZenohOptions(listen=tuple(cfg.zenoh.listen), connect=tuple(cfg.zenoh.connect),
                                 config_file=cfg.zenoh.config, tls_certificate=cfg.zenoh.certificate,
                                 tls_private_key=cfg.zenoh.private_key)
@@ -357,8 +363,66 @@ def check(machine: str, prefix: Path, report: Report, reach: bool = True, one_pr
                     report.add("warn" if why else "ok", f"{name}: {ep} " + (
                         f"unreachable ({why}): is the other computer up and its target started?" if why else
                         "reachable"))
-    report.add(*_access_control_hint(prefix / "etc/orbitemu/zenoh" / m.zenoh, DEPLOY / "zenoh" / m.zenoh))
+    zen = prefix / "etc/orbitemu/zenoh" / m.zenoh
+    report.add(*_access_control_hint(zen, DEPLOY / "zenoh" / m.zenoh))
+    report.add(*_scenario_wrench_hint(zen, prefix / "etc/orbitemu/lab.toml", scenarios))
     report.add(*_clock_hint())
+
+
+def _scenario_wrench_hint(installed: Path, lab: Path, extra: list[str]) -> tuple[str, str]:
+    """Do the rules let each sensor put the wrench of the satellite every scenario mounts on it? The rules name
+    one satellite per sensor (`lab_acl`), a scenario may name another: its contact would never reach the ODS."""
+    import json
+
+    import zenoh
+
+    from services.deploy.acl import allows
+    from services.interfaces.keys import Keys
+    from services.interfaces.scenario import SCENARIO_DIR
+    from services.plan import load_plan
+
+    try:
+        acl = json.loads(zenoh.Config.from_file(str(installed)).get_json("access_control"))
+    except Exception as err:  # zenoh's own parse error, named by the checks above
+        return "warn", f"scenario wrenches not compared ({err})"
+    keys, gaps, seen = Keys(), [], 0
+    for sc in sorted({*(str(f) for f in SCENARIO_DIR.glob("*.toml")), *extra}):
+        try:
+            plan = load_plan(sc, lab)
+        except Exception:  # a scenario this lab cannot run: nothing it could send
+            continue
+        seen += 1
+        for sensor in plan.sensors.values():
+            key = keys.sat_wrench(sensor.sat_id)
+            if not allows(acl, f"ftsensor-{sensor.sensor_id}", "put", key):
+                gaps.append(f"{Path(sc).stem}: ftsensor-{sensor.sensor_id} on {key}")
+    if gaps:
+        return "warn", (f"{installed}: the access control refuses these scenarios' contact wrenches (the ODS would "
+                        f"never see the contact): {'; '.join(gaps)} — add each key to the sensor's `-put` rule on "
+                        "both computers")
+    return "ok", f"every sensor's wrench of {seen} scenarios is granted by the access control"
+
+
+#: what the units' `ProtectHome=yes` hides from the services
+HIDDEN_BY_PROTECT_HOME = (Path("/home"), Path("/root"), Path("/run/user"))
+
+
+def _protect_home_hint(launcher: Path, installed_at_root: bool) -> tuple[str, str]:
+    """Can the services, run by systemd with `ProtectHome=yes`, see the launcher's interpreter and the checkout?
+    A venv made from a Python under /root or /home (pyenv, a user's build), or a checkout there, starts nowhere."""
+    text = launcher.read_text()
+    found = re.search(r"^export PYTHONPATH=(.+)$", text, re.M), re.search(r"^exec (\S+) -m services\.cli", text, re.M)
+    if not all(found):
+        return "warn", f"{launcher}: not written by this version's install (run it again)"
+    source, python = (Path(m.group(1)) for m in found if m)
+    hidden = [f"{what} {path} (really {real})" for what, path in (("the interpreter", python), ("the checkout", source))
+              if any((real := Path(os.path.realpath(path))) == h or h in real.parents for h in HIDDEN_BY_PROTECT_HOME)]
+    if not hidden:
+        return "ok", f"interpreter {python} and checkout {source} visible to the services (outside /home, /root)"
+    why = (f"{' and '.join(hidden)} under /home, /root or /run/user, which the units' ProtectHome=yes hides: "
+           "no service would start. Clone to /opt/orbitemu/src and bootstrap it with a Python outside those "
+           "(PYTHON=/usr/bin/python3.11 ./scripts/bootstrap, or one installed under /opt or /usr/local)")
+    return ("FAIL" if installed_at_root else "warn"), why + ("" if installed_at_root else " (when installed at /)")
 
 
 def _access_control_hint(installed: Path, shipped: Path) -> tuple[str, str]:

@@ -35,6 +35,7 @@ from services.deploy.units import environment, exec_start, parse_unit, working_d
 from services.interfaces.lab import load_lab
 from services.interfaces.tomlconfig import ConfigError, load
 from services.recorder.reading import raw_messages
+from services.runtime.bus import key_matches
 from services.runtime.service import ServiceConfig, base_parser, resolve_config, zenoh_options
 from services.runtime.zenoh_bus import DEFAULT_LISTEN, ZenohOptions, config_endpoints, make_config
 from tests.support import ROOT, wait_until
@@ -206,9 +207,11 @@ def test_acl_grants_exactly_the_issue_rules() -> None:
                     grants.setdefault(subj, set()).update((msg, k) for msg in r["messages"] for k in r["key_exprs"])
 
     def who(msg: str, key: str) -> set[str]:
-        return {s for s, g in grants.items() if (msg, key) in g}
+        """The identities a rule lets send `msg` on `key` (a concrete key, or a rule's own pattern)."""
+        return {s for s, g in grants.items() if any(m == msg and (k == key or key_matches(k, key)) for m, k in g)}
 
     assert who("put", "emu/sat/sat1/state") == who("put", "emu/sat/sat2/thrust") == {"ods"}
+    assert who("put", "emu/sat/chaser/state") == who("put", "emu/sat/chaser/thrust") == {"ods"}  # (rendezvous)
     assert who("declare_queryable", "emu/ods/control") == {"ods"}
     # every node answers its own scenario queryable; robot R's approach only its controller
     assert who("declare_queryable", "emu/plan/ods/ods") == {"ods"}
@@ -275,7 +278,9 @@ def test_units_are_hardened_notify_services(prefix: Path) -> None:
             assert argv[0] == str(prefix / "opt/orbitemu/bin/orbitemu") and os.access(argv[0], os.X_OK)
             assert argv[1] == unit.name.split("-", 1)[1].split("@")[0].split(".")[0], inst
             if "controller" in inst or "ods" in inst or "ftsensor" in inst:
-                assert svc["CPUSchedulingPolicy"] == "fifo" and svc["LimitMEMLOCK"] == "infinity", inst
+                assert svc["CPUSchedulingPolicy"] == "fifo", inst
+            if svc.get("CPUSchedulingPolicy") == "fifo":  # a real-time service locks its memory (the recorder too)
+                assert svc["LimitMEMLOCK"] == "infinity", inst
 
 
 @pytest.fixture(scope="module")
@@ -345,7 +350,9 @@ def test_install_is_idempotent_and_keeps_the_users_edits(tmp_path: Path, cert_di
     p = tmp_path / "root"
     _install(p, cert_dir)
     again = _install(p, cert_dir)
-    assert {lv for lv, _ in again.lines} == {"ok"}, [x for x in again.lines if x[0] != "ok"]
+    # (but where this machine's interpreter lives: a pyenv build under /root here, named as the services' problem)
+    changed = [x for x in again.lines if x[0] != "ok" and "ProtectHome" not in x[1]]
+    assert not changed, changed
     cfg = p / "etc/orbitemu/ods.toml"
     cfg.write_text(cfg.read_text().replace(f"tls/{SIM}:7447", f"tls/{SIM}:7500"))
     lab = p / "etc/orbitemu/lab.toml"
@@ -354,6 +361,26 @@ def test_install_is_idempotent_and_keeps_the_users_edits(tmp_path: Path, cert_di
     assert ("kept", f"{cfg} (edited here; the shipped version is ods.toml.new)") in third.lines
     assert "7500" in cfg.read_text() and "calibrated" in lab.read_text()
     assert (p / "etc/orbitemu/ods.toml.new").exists()
+
+
+def test_check_names_an_interpreter_or_checkout_the_units_cannot_see(tmp_path: Path) -> None:
+    """The units run with ProtectHome=yes: a venv made from a Python under /root or /home (pyenv), or a checkout
+    there, would start no service. `deploy check` follows the symlinks and names it (FAIL when installed at /)."""
+    from services.deploy.install import _protect_home_hint, launcher_text
+
+    links = tmp_path / "venv"
+    links.mkdir()
+    (links / "hidden").symlink_to("/home/someone/.pyenv/versions/3.11.7/bin/python3.11")
+    (links / "system").symlink_to("/usr/bin/python3")
+    launcher = tmp_path / "orbitemu"
+    for python, source, level in ((links / "system", tmp_path, "ok"), (links / "hidden", tmp_path, "warn"),
+                                  (links / "system", Path("/root/orbitemu"), "warn")):
+        launcher.write_text(launcher_text(str(python), source))
+        got, text = _protect_home_hint(launcher, installed_at_root=False)
+        assert got == level, text
+        if level != "ok":
+            assert "ProtectHome=yes hides" in text and "/opt/orbitemu/src" in text, text
+    assert _protect_home_hint(launcher, installed_at_root=True)[0] == "FAIL"
 
 
 def test_check_passes_on_a_good_install_and_names_each_problem(tmp_path: Path, cert_dir: Path) -> None:
@@ -366,6 +393,15 @@ def test_check_passes_on_a_good_install_and_names_each_problem(tmp_path: Path, c
         check(machine, p, r, reach=False)
         assert not r.failed, [x for x in r.lines if x[0] == "FAIL"]
         assert any(lv == "ok" and "access control is this version's lab rules" in t for lv, t in r.lines), r.lines
+        assert any(lv == "ok" and "every sensor's wrench of" in t for lv, t in r.lines), r.lines
+    # a scenario mounting sensor ft_1 on a satellite the rules do not name for it: its contact would be refused
+    renamed = tmp_path / "client.toml"
+    renamed.write_text((ROOT / "scenarios/collision.toml").read_text().replace('id = "sat1"', 'id = "client"'))
+    ft1 = p / "etc/orbitemu/ftsensor_ft_1.toml"
+    ft1.write_text(ft1.read_text().replace('scenario = "collision"', f'scenario = "{renamed}"'))
+    r = Report()
+    check("control", p, r, reach=False)
+    assert any(lv == "warn" and "client: ftsensor-ft_1 on emu/sat/client/wrench" in t for lv, t in r.lines), r.lines
     # rules of an older version kept in an edited file: named (they refused the approach and the e-stop recall)
     zen = p / "etc/orbitemu/zenoh/simulator-pc.json5"
     zen.write_text(zen.read_text().replace('"emu/robot/robot_1/approach",', "", 1))

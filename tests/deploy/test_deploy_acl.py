@@ -116,7 +116,7 @@ def test_every_queryable_answers_who_uses_it_and_nobody_else(lab: tuple[Session,
         dash = session("dashboard", "simulator", f"tls/{SIM}:0")
         sessions += [ods, ctl2, sensor, dash]
         heard: list[tuple[str, bytes]] = []
-        dash.declare_subscriber("emu/sat/*/thrust", lambda s: heard.append((str(s.key_expr), s.payload.to_bytes())))
+        dash.declare_subscriber("emu/sat/**", lambda s: heard.append((str(s.key_expr), s.payload.to_bytes())))
 
         def answers(name: str) -> Callable[[zenoh.Query], None]:
             return lambda q: q.reply(q.key_expr, name.encode())
@@ -153,16 +153,18 @@ def test_every_queryable_answers_who_uses_it_and_nobody_else(lab: tuple[Session,
         assert ask(sensor, "emu/robot/robot_1/approach") == []
         assert ask(ctl2, "emu/plan/controller/robot_1") == []
         assert ask(ctl2, "emu/robot/robot_1/approach") == []
-        # the ODS's thrust reaches the dashboard, a sensor's put on the same key does not
-        pubs = {n: s.declare_publisher("emu/sat/sat1/thrust") for n, s in (("ods", ods), ("ftsensor-ft_1", sensor))}
-        wait_until(lambda: all(p.matching_status.matching for p in pubs.values()), 10, "the thrust subscription")
+        # the ODS's states and thrusts of satellites a scenario names as it likes (rendezvous: chaser, target)
+        # reach the dashboard, a sensor's puts on the same keys do not
+        keys = ("emu/sat/chaser/thrust", "emu/sat/chaser/state", "emu/sat/target/state")
+        pubs = {(n, k): s.declare_publisher(k) for n, s in (("ods", ods), ("ftsensor-ft_1", sensor)) for k in keys}
+        wait_until(lambda: all(p.matching_status.matching for p in pubs.values()), 10, "the dashboard's subscription")
         for _ in range(20):
-            for n, p in pubs.items():
+            for (n, _k), p in pubs.items():
                 p.put(n.encode())
             time.sleep(0.02)
-        wait_until(lambda: ("emu/sat/sat1/thrust", b"ods") in heard, 10, "the ODS's thrust")
+        wait_until(lambda: all((k, b"ods") in heard for k in keys), 10, "the ODS's satellite states and thrust")
         time.sleep(0.2)
-        assert ("emu/sat/sat1/thrust", b"ftsensor-ft_1") not in heard
+        assert not [k for k, who in heard if who != b"ods"], heard
     finally:
         for s in sessions:
             s.close()
