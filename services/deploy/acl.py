@@ -96,20 +96,27 @@ def lab_acl(robot_sat_sensor: list[tuple[str, str, str]], prefix: str = "emu") -
 
 def allows(acl: dict[str, object], identity: str, message: str, key: str) -> bool:
     """Whether the rule set lets `identity` (a certificate common name) send `message` on the concrete `key`, as a
-    receiving session checks it (ingress)."""
+    receiving session checks it (ingress), the way Zenoh decides: access control off lets everything through; else a
+    matching deny wins over a matching allow, and with neither the default permission decides. A rule without
+    flows applies to both. Subjects are matched on their common names alone (a subject without any matches every
+    identity): interfaces, link protocols, user names and ids are not known here."""
     def items(d: object, name: str) -> list[Any]:  # (Zenoh writes the fields a file leaves out as null)
         return list((d.get(name) if isinstance(d, dict) else None) or [])
 
-    # a subject without common names matches every identity (the "anyone" of the shipped rules)
+    if not acl.get("enabled"):
+        return True
     subjects = {str(s.get("id")) for s in items(acl, "subjects")
                 if isinstance(s, dict) and (s.get("cert_common_names") is None or identity in s["cert_common_names"])}
     rules = {str(r.get("id")): r for r in items(acl, "rules") if isinstance(r, dict)}
+    verdicts = set()
     for pol in items(acl, "policies"):
         if not subjects & set(items(pol, "subjects")):
             continue
         for rid in items(pol, "rules"):
             r = rules.get(rid, {})
-            if ("ingress" in items(r, "flows") and r.get("permission") == "allow" and message in items(r, "messages")
+            if (("ingress" in items(r, "flows") or r.get("flows") is None) and message in items(r, "messages")
                     and any(key_matches(k, key) for k in items(r, "key_exprs"))):
-                return True
-    return False
+                verdicts.add(r.get("permission"))
+    if "deny" in verdicts:
+        return False
+    return "allow" in verdicts or acl.get("default_permission") == "allow"

@@ -293,7 +293,7 @@ def check(machine: str, prefix: Path, report: Report, reach: bool = True, one_pr
     from services.runtime.zenoh_bus import ZenohOptions, config_endpoints, make_config
 
     m = machine_spec(machine, one_process)
-    scenarios: list[str] = []  # the ones the services are configured with
+    scenarios: list[tuple[str, str]] = []  # (scenario, lab) the services are configured with
     units = [prefix / UNIT_DIR / u for u in m.units]
     missing = [u for u in units if not u.exists()]
     for u in missing:
@@ -329,7 +329,7 @@ def check(machine: str, prefix: Path, report: Report, reach: bool = True, one_pr
         try:
             cfg = load(path, ServiceConfig)
             load_plan(cfg.scenario, cfg.lab)  # the scenario and the lab as the service will compile them
-            scenarios.append(str(cfg.scenario))
+            scenarios.append((str(cfg.scenario), str(cfg.lab)))
             opts = ZenohOptions(listen=tuple(cfg.zenoh.listen), connect=tuple(cfg.zenoh.connect),
                                 config_file=cfg.zenoh.config, tls_certificate=cfg.zenoh.certificate,
                                 tls_private_key=cfg.zenoh.private_key)
@@ -369,58 +369,83 @@ def check(machine: str, prefix: Path, report: Report, reach: bool = True, one_pr
     report.add(*_clock_hint())
 
 
-def _scenario_wrench_hint(installed: Path, lab: Path, extra: list[str]) -> tuple[str, str]:
+def _scenario_wrench_hint(installed: Path, lab: Path, configured: list[tuple[str, str]]) -> tuple[str, str]:
     """Do the rules let each sensor put the wrench of the satellite every scenario mounts on it? The rules name
-    one satellite per sensor (`lab_acl`), a scenario may name another: its contact would never reach the ODS."""
+    one satellite per sensor (`lab_acl`), a scenario may name another: its contact would never reach the ODS.
+    The scenarios: those the services are configured with (with their lab) and every shipped one (with the
+    configured lab, else the installed lab file), each compiled once."""
     import json
 
     import zenoh
 
     from services.deploy.acl import allows
     from services.interfaces.keys import Keys
-    from services.interfaces.scenario import SCENARIO_DIR
+    from services.interfaces.scenario import SCENARIO_DIR, resolve_scenario_path
     from services.plan import load_plan
 
     try:
         acl = json.loads(zenoh.Config.from_file(str(installed)).get_json("access_control"))
     except Exception as err:  # zenoh's own parse error, named by the checks above
         return "warn", f"scenario wrenches not compared ({err})"
-    keys, gaps, seen = Keys(), [], 0
-    for sc in sorted({*(str(f) for f in SCENARIO_DIR.glob("*.toml")), *extra}):
+    labs = [lb for _, lb in configured if lb] or [str(lab)]
+    runs: dict[Path, str] = {}
+    for sc, lb in [*configured, *((str(f), labs[0]) for f in sorted(SCENARIO_DIR.glob("*.toml")))]:
         try:
-            plan = load_plan(sc, lab)
-        except Exception:  # a scenario this lab cannot run: nothing it could send
+            runs.setdefault(resolve_scenario_path(sc).resolve(), lb)
+        except (FileNotFoundError, ValueError):  # a configured scenario that is not there: the config check says so
+            continue
+    keys, gaps, seen, broken = Keys(), [], 0, []
+    for sc_path, lb in runs.items():
+        try:
+            plan = load_plan(sc_path, lb)
+        except Exception as err:  # a scenario this lab cannot run: nothing it could send
+            broken.append(f"{sc_path.stem} ({str(err).splitlines()[0][:80]})")
             continue
         seen += 1
         for sensor in plan.sensors.values():
             key = keys.sat_wrench(sensor.sat_id)
             if not allows(acl, f"ftsensor-{sensor.sensor_id}", "put", key):
-                gaps.append(f"{Path(sc).stem}: ftsensor-{sensor.sensor_id} on {key}")
+                gaps.append(f"{sc_path.stem}: ftsensor-{sensor.sensor_id} on {key}")
     if gaps:
         return "warn", (f"{installed}: the access control refuses these scenarios' contact wrenches (the ODS would "
                         f"never see the contact): {'; '.join(gaps)} — add each key to the sensor's `-put` rule on "
                         "both computers")
+    if not seen:
+        return "warn", f"no scenario compiled against the lab to compare its sensor wrenches: {'; '.join(broken)}"
     return "ok", f"every sensor's wrench of {seen} scenarios is granted by the access control"
 
 
-#: what the units' `ProtectHome=yes` hides from the services
-HIDDEN_BY_PROTECT_HOME = (Path("/home"), Path("/root"), Path("/run/user"))
+#: what the units hide from the services: `ProtectHome=yes` these, `PrivateTmp=yes` the machine's /tmp
+HIDDEN_FROM_UNITS = (Path("/home"), Path("/root"), Path("/run/user"), Path("/tmp"), Path("/var/tmp"))
 
 
-def _protect_home_hint(launcher: Path, installed_at_root: bool) -> tuple[str, str]:
-    """Can the services, run by systemd with `ProtectHome=yes`, see the launcher's interpreter and the checkout?
-    A venv made from a Python under /root or /home (pyenv, a user's build), or a checkout there, starts nowhere."""
-    text = launcher.read_text()
+def _protect_home_hint(launcher: Path, installed_at_root: bool,
+                       hidden_dirs: tuple[Path, ...] = HIDDEN_FROM_UNITS) -> tuple[str, str]:
+    """Can the services, run by systemd with `ProtectHome=yes` and `PrivateTmp=yes`, see the launcher's interpreter
+    and the checkout, both as written and with every symlink followed? A venv made from a Python under /root or /home
+    (pyenv, a user's build), a venv or checkout there or in /tmp, starts no service."""
+    try:
+        text = launcher.read_text()
+    except (OSError, UnicodeError) as err:
+        return "warn", f"{launcher}: not readable as the launcher install writes ({err}): run the install again"
     found = re.search(r"^export PYTHONPATH=(.+)$", text, re.M), re.search(r"^exec (\S+) -m services\.cli", text, re.M)
     if not all(found):
         return "warn", f"{launcher}: not written by this version's install (run it again)"
     source, python = (Path(m.group(1)) for m in found if m)
-    hidden = [f"{what} {path} (really {real})" for what, path in (("the interpreter", python), ("the checkout", source))
-              if any((real := Path(os.path.realpath(path))) == h or h in real.parents for h in HIDDEN_BY_PROTECT_HOME)]
+
+    def under(path: Path) -> bool:
+        return any(path == h or h in path.parents for h in hidden_dirs)
+
+    hidden = []
+    for what, path in (("the interpreter", python), ("the checkout", source)):
+        real = Path(os.path.realpath(path))
+        if under(path) or under(real):
+            hidden.append(f"{what} {path}" + (f" (really {real})" if real != path else ""))
+    shown = ", ".join(str(h) for h in hidden_dirs)
     if not hidden:
-        return "ok", f"interpreter {python} and checkout {source} visible to the services (outside /home, /root)"
-    why = (f"{' and '.join(hidden)} under /home, /root or /run/user, which the units' ProtectHome=yes hides: "
-           "no service would start. Clone to /opt/orbitemu/src and bootstrap it with a Python outside those "
+        return "ok", f"interpreter {python} and checkout {source} visible to the services (outside {shown})"
+    why = (f"{' and '.join(hidden)} under {shown}, which the units hide (ProtectHome=yes, PrivateTmp=yes): no "
+           "service would start. Clone to /opt/orbitemu/src and bootstrap it with a Python outside those "
            "(PYTHON=/usr/bin/python3.11 ./scripts/bootstrap, or one installed under /opt or /usr/local)")
     return ("FAIL" if installed_at_root else "warn"), why + ("" if installed_at_root else " (when installed at /)")
 

@@ -364,23 +364,57 @@ def test_install_is_idempotent_and_keeps_the_users_edits(tmp_path: Path, cert_di
 
 
 def test_check_names_an_interpreter_or_checkout_the_units_cannot_see(tmp_path: Path) -> None:
-    """The units run with ProtectHome=yes: a venv made from a Python under /root or /home (pyenv), or a checkout
-    there, would start no service. `deploy check` follows the symlinks and names it (FAIL when installed at /)."""
-    from services.deploy.install import _protect_home_hint, launcher_text
+    """The units run with ProtectHome=yes and PrivateTmp=yes: a venv made from a Python under /root or /home (pyenv),
+    a venv or a checkout there or in /tmp, would start no service. `deploy check` looks at each path as the launcher
+    writes it and with its symlinks followed, and names it (FAIL when installed at /). Here `home` stands for the
+    hidden directories (the test cannot write to /home)."""
+    from services.deploy.install import HIDDEN_FROM_UNITS, _protect_home_hint, launcher_text
 
-    links = tmp_path / "venv"
-    links.mkdir()
-    (links / "hidden").symlink_to("/home/someone/.pyenv/versions/3.11.7/bin/python3.11")
-    (links / "system").symlink_to("/usr/bin/python3")
+    assert {Path("/home"), Path("/root"), Path("/run/user"), Path("/tmp")} <= set(HIDDEN_FROM_UNITS)
+    home, opt = tmp_path / "home", tmp_path / "opt"
+    (home / "u/.pyenv/bin").mkdir(parents=True)
+    (opt / "venv/bin").mkdir(parents=True)
+    (home / "u/.pyenv/bin/python3.11").touch()
+    (opt / "venv/bin/python").symlink_to(home / "u/.pyenv/bin/python3.11")  # a venv made from a pyenv build
+    (opt / "venv/bin/system").symlink_to("/usr/bin/python3")
+    (home / "u/venv").symlink_to(opt / "venv")  # a venv reached through a path under home
     launcher = tmp_path / "orbitemu"
-    for python, source, level in ((links / "system", tmp_path, "ok"), (links / "hidden", tmp_path, "warn"),
-                                  (links / "system", Path("/root/orbitemu"), "warn")):
+    cases = ((opt / "venv/bin/system", opt / "src", "ok"), (opt / "venv/bin/python", opt / "src", "warn"),
+             (home / "u/venv/bin/system", opt / "src", "warn"), (opt / "venv/bin/system", home / "u/src", "warn"))
+    for python, source, level in cases:
         launcher.write_text(launcher_text(str(python), source))
-        got, text = _protect_home_hint(launcher, installed_at_root=False)
-        assert got == level, text
+        got, text = _protect_home_hint(launcher, installed_at_root=False, hidden_dirs=(home,))
+        assert got == level, (python, source, text)
         if level != "ok":
-            assert "ProtectHome=yes hides" in text and "/opt/orbitemu/src" in text, text
-    assert _protect_home_hint(launcher, installed_at_root=True)[0] == "FAIL"
+            assert "ProtectHome=yes" in text and "/opt/orbitemu/src" in text, text
+    assert _protect_home_hint(launcher, installed_at_root=True, hidden_dirs=(home,))[0] == "FAIL"
+    launcher.unlink()
+    launcher.mkdir()  # not a launcher at all: named, the check goes on
+    assert _protect_home_hint(launcher, installed_at_root=True)[0] == "warn"
+
+
+def test_allows_reads_a_rule_set_as_zenoh_does() -> None:
+    """`acl.allows`, which `deploy check` uses: access control off lets everything through, a deny beats an allow,
+    a rule without flows applies to ingress too, the default permission decides when nothing matches."""
+    import copy
+
+    from services.deploy.acl import allows
+
+    acl = lab_acl([("robot_1", "sat1", "ft_1"), ("robot_2", "sat2", "ft_2")])
+    assert allows(acl, "ods", "put", "emu/sat/chaser/state") and not allows(acl, "ftsensor-ft_1", "put", "emu/estop")
+    assert not allows(acl, "ftsensor-ft_1", "put", "emu/sat/sat2/wrench")
+    assert allows(acl, "anyone-at-all", "declare_subscriber", "emu/robot/robot_1/state")
+    off = copy.deepcopy(acl)
+    off["enabled"] = False
+    assert allows(off, "ftsensor-ft_1", "put", "emu/estop")
+    deny = copy.deepcopy(acl)
+    deny["rules"].append({"id": "no", "permission": "deny", "flows": None, "messages": ["put"],  # type: ignore[attr-defined]
+                          "key_exprs": ["emu/sat/sat1/state"]})
+    deny["policies"].append({"id": "p", "rules": ["no"], "subjects": ["anyone"]})  # type: ignore[attr-defined]
+    assert not allows(deny, "ods", "put", "emu/sat/sat1/state") and allows(deny, "ods", "put", "emu/sat/sat2/state")
+    lax = copy.deepcopy(acl)
+    lax["default_permission"] = "allow"
+    assert allows(lax, "ftsensor-ft_1", "put", "emu/anything")
 
 
 def test_check_passes_on_a_good_install_and_names_each_problem(tmp_path: Path, cert_dir: Path) -> None:

@@ -8,6 +8,7 @@ else. The full two-computer version is tests/deploy/test_two_host.py."""
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -16,6 +17,7 @@ import pytest
 import zenoh
 
 from services.deploy import certs
+from services.deploy.acl import allows
 from services.deploy.install import MACHINES, Report, install
 from services.interfaces import codec
 from services.interfaces.messages import OdsControlReply, OdsControlRequest
@@ -30,9 +32,9 @@ Session = Callable[[str, str, str], zenoh.Session]
 
 
 @pytest.fixture
-def lab(tmp_path: Path) -> tuple[Session, str]:
+def lab(tmp_path: Path) -> tuple[Session, str, Path]:
     """Both machines installed with the lab's certificates; a session factory (identity, machine, listen) whose
-    sessions all connect to one hub endpoint (returned too: the first session listens on it)."""
+    sessions all connect to one hub endpoint (returned too: the first session listens on it), and /etc/orbitemu."""
     cdir = tmp_path / "certs"
     certs.make_lab_certs(cdir, certs.lab_identities(["robot_1", "robot_2"], ["ft_1", "ft_2"], SIM, CTL))
     prefix = tmp_path / "root"
@@ -48,11 +50,11 @@ def lab(tmp_path: Path) -> tuple[Session, str]:
             config_file=str(f), listen=(listen,), connect=(hub,) if listen != hub else (f"tls/{SIM}:{free_port()}",),
             tls_certificate=str(etc / f"tls/{identity}.crt"), tls_private_key=str(etc / f"tls/{identity}.key"))))
 
-    return session, hub
+    return session, hub, etc
 
 
-def test_zenoh_enforces_the_lab_rules(lab: tuple[Session, str]) -> None:
-    session, hub = lab
+def test_zenoh_enforces_the_lab_rules(lab: tuple[Session, str, Path]) -> None:
+    session, hub, _etc = lab
     port = int(hub.rsplit(":", 1)[1])
 
     got: list[tuple[str, bytes]] = []
@@ -101,11 +103,11 @@ def test_zenoh_enforces_the_lab_rules(lab: tuple[Session, str]) -> None:
             s.close()
 
 
-def test_every_queryable_answers_who_uses_it_and_nobody_else(lab: tuple[Session, str]) -> None:
+def test_every_queryable_answers_who_uses_it_and_nobody_else(lab: tuple[Session, str, Path]) -> None:
     """The services' own queries under the shipped rules (they were refused: the operator's approach of a real arm,
     the scenario load on every node, a restarted node's e-stop recall; the ODS's thrusts were dropped). Each
     answer names who gave it; sensor ft_1's valid certificate declares the same queryables and asks the same."""
-    session, hub = lab
+    session, hub, etc = lab
     sessions: list[zenoh.Session] = []
     try:
         ctl1 = session("controller-robot_1", "control", hub)
@@ -138,21 +140,32 @@ def test_every_queryable_answers_who_uses_it_and_nobody_else(lab: tuple[Session,
                 consolidation=zenoh.ConsolidationMode.NONE)
                 if r.ok is not None)
 
-        # the permitted answers first (declarations reach every peer in flight; this waits for them); the
-        # sensor's queryables on the same keys are never among them
-        wait_until(lambda: ask(dash, "emu/robot/robot_1/approach") == [b"controller-robot_1"], 10,
-                   "the operator's approach query answered by controller robot_1 alone")
-        assert ask(dash, "emu/plan/controller/robot_1") == [b"controller-robot_1"]
-        assert ask(dash, "emu/plan/ods/ods") == [b"ods"]
-        assert ask(dash, "emu/plan/ftsensor/ft_1") == [b"ftsensor-ft_1"]
+        def answered(s: zenoh.Session, key: str, want: list[bytes], what: str) -> None:
+            """Wait until exactly `want` answer (declarations reach every peer in flight)."""
+            wait_until(lambda: ask(s, key) == want, 10, f"{what}: {want}, got {ask(s, key)}")
+
+        def refused(s: zenoh.Session, key: str) -> None:
+            """`s` sees a permitted queryable on `key` (its declaration arrived), and its query gets no answer."""
+            q = s.declare_querier(key, target=zenoh.QueryTarget.ALL, allowed_destination=zenoh.Locality.REMOTE)
+            try:
+                wait_until(lambda: q.matching_status.matching, 10, f"a queryable on {key} seen by the asker")
+            finally:
+                q.undeclare()
+            assert ask(s, key) == [], key
+
+        # the permitted answers, from exactly their owners: the sensor's queryables on the same keys never answer
+        answered(dash, "emu/robot/robot_1/approach", [b"controller-robot_1"], "the operator's approach query")
+        answered(dash, "emu/plan/controller/robot_1", [b"controller-robot_1"], "the operator's scenario query")
+        answered(dash, "emu/plan/ods/ods", [b"ods"], "the operator's scenario query")
+        answered(dash, "emu/plan/ftsensor/ft_1", [b"ftsensor-ft_1"], "the operator's scenario query")
         # a node (re)starting asks every peer for the latch: the ODS's and the controller's answers, not the sensor's
-        assert ask(ctl2, "emu/estop/latched") == [b"controller-robot_1", b"ods"]
-        assert ask(ods, "emu/estop/latched") == [b"controller-robot_1"]
+        answered(ctl2, "emu/estop/latched", [b"controller-robot_1", b"ods"], "controller robot_2's latch recall")
+        answered(ods, "emu/estop/latched", [b"controller-robot_1"], "the ODS's latch recall")
         # a non-operator's queries reach no one, a non-follower's latch question neither
-        assert ask(sensor, "emu/estop/latched") == []
-        assert ask(sensor, "emu/robot/robot_1/approach") == []
-        assert ask(ctl2, "emu/plan/controller/robot_1") == []
-        assert ask(ctl2, "emu/robot/robot_1/approach") == []
+        refused(sensor, "emu/estop/latched")
+        refused(sensor, "emu/robot/robot_1/approach")
+        refused(ctl2, "emu/plan/controller/robot_1")
+        refused(ctl2, "emu/robot/robot_1/approach")
         # the ODS's states and thrusts of satellites a scenario names as it likes (rendezvous: chaser, target)
         # reach the dashboard, a sensor's puts on the same keys do not
         keys = ("emu/sat/chaser/thrust", "emu/sat/chaser/state", "emu/sat/target/state")
@@ -165,6 +178,19 @@ def test_every_queryable_answers_who_uses_it_and_nobody_else(lab: tuple[Session,
         wait_until(lambda: all((k, b"ods") in heard for k in keys), 10, "the ODS's satellite states and thrust")
         time.sleep(0.2)
         assert not [k for k, who in heard if who != b"ods"], heard
+        # `deploy check` reads the installed rules with `acl.allows`: it agrees with what Zenoh did here
+        rules = json.loads(zenoh.Config.from_file(str(etc / "zenoh/simulator-pc.json5")).get_json("access_control"))
+        seen = [("dashboard", "query", "emu/robot/robot_1/approach", True),
+                ("dashboard", "query", "emu/plan/ods/ods", True),
+                ("controller-robot_2", "query", "emu/estop/latched", True), ("ods", "query", "emu/estop/latched", True),
+                ("ftsensor-ft_1", "query", "emu/estop/latched", False),
+                ("ftsensor-ft_1", "query", "emu/robot/robot_1/approach", False),
+                ("controller-robot_2", "query", "emu/plan/controller/robot_1", False),
+                ("controller-robot_1", "declare_queryable", "emu/robot/robot_1/approach", True),
+                ("ftsensor-ft_1", "declare_queryable", "emu/robot/robot_1/approach", False),
+                ("ftsensor-ft_1", "declare_queryable", "emu/estop/latched", False),
+                *((who, "put", k, who == "ods") for k in keys for who in ("ods", "ftsensor-ft_1"))]
+        assert [x for x in seen if allows(rules, x[0], x[1], x[2]) != x[3]] == []
     finally:
         for s in sessions:
             s.close()

@@ -15,7 +15,7 @@ import pytest
 
 from services.controller.backends.sim import SimRobot
 from services.controller.node import ControllerNode
-from services.estop_latch import newest, recall_estop, serve_estop_latch
+from services.estop_latch import FUTURE_TOLERANCE_S, believable, newest, recall_estop, serve_estop_latch
 from services.interfaces.keys import Keys
 from services.interfaces.messages import EStop, Time
 from services.ods.node import OdsNode
@@ -95,29 +95,30 @@ def test_the_newest_message_decides() -> None:
     assert newest(None, None) is None
 
 
-@pytest.mark.parametrize("newest_engaged", [True, False])
-def test_every_peers_answer_reaches_the_recall(newest_engaged: bool) -> None:
-    """Two running nodes disagree (one missed the last e-stop message): both answers arrive — they reply on the
-    same key, and Zenoh's default consolidation kept only one of them, of its choosing — and the newer decides,
-    whichever of the two holds it and whichever answers first."""
+def _recall_between(ods_last: EStop, ctl_last: EStop, first: str) -> EStop | None:
+    """A starting node's recall from two running peers (ODS, controller robot_1) answering `ods_last` and
+    `ctl_last` over real Zenoh sessions; `first` ("ods" / "controller") answers first, the other only after it has
+    replied, and 50 ms later."""
     keys = Keys()
     port = free_port()
-    older = EStop(timestamp=Time.from_ns(1_000_000), engaged=not newest_engaged, source="test")
-    newer = EStop(timestamp=Time.from_ns(2_000_000), engaged=newest_engaged, source="test")
     stop = threading.Event()
-    peers = [ZenohBus(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), keys, "ods", "ods", watch_liveliness=False),
-             ZenohBus(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",)), keys, "controller", "robot_1",
-                      watch_liveliness=False)]
-    for bus, (service, ident), msg in zip(peers, (("ods", "ods"), ("controller", "robot_1")), (newer, older),
-                                          strict=True):
-        serve_estop_latch(bus, keys, service, ident, lambda m=msg: m)
-        bus.announce()
+    ods = ZenohBus(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), keys, "ods", "ods", watch_liveliness=False)
+    ctl = ZenohBus(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",)), keys, "controller", "robot_1",
+                   watch_liveliness=False)
+    serve_estop_latch(ods, keys, "ods", "ods", lambda: ods_last)
+    serve_estop_latch(ctl, keys, "controller", "robot_1", lambda: ctl_last)
+    for b in (ods, ctl):
+        b.announce()
+    one, other = (ods, ctl) if first == "ods" else (ctl, ods)
 
-    def serve() -> None:  # the nodes' threads: the one holding the newer message answers later than the other
+    def serve() -> None:  # the nodes' threads
+        answered_at = 0.0
         while not stop.is_set():
-            peers[1].poll_queries()
-            time.sleep(0.02)
-            peers[0].poll_queries()
+            if not answered_at and one.poll_queries():
+                answered_at = time.monotonic()
+            if answered_at and time.monotonic() - answered_at > 0.05:
+                other.poll_queries()
+            time.sleep(0.002)
 
     server = threading.Thread(target=serve, daemon=True)
     asker = ZenohBus(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",)), keys, "controller", "robot_2")
@@ -125,10 +126,46 @@ def test_every_peers_answer_reaches_the_recall(newest_engaged: bool) -> None:
         server.start()
         wait_until(lambda: {("ods", "ods"), ("controller", "robot_1")} <= asker.alive_peers(), 10.0,
                    "both peers' tokens")
-        got = recall_estop(asker, keys, timeout_s=3.0)
-        assert got == newer, got
+        return recall_estop(asker, keys, timeout_s=3.0)
     finally:
         stop.set()
         server.join(5.0)
-        for b in (asker, *peers):
+        for b in (asker, ods, ctl):
             b.close()
+
+
+@pytest.mark.parametrize("first", ["newer", "older"])
+@pytest.mark.parametrize("newer_at", ["ods", "controller"])
+@pytest.mark.parametrize("newest_engaged", [True, False])
+def test_every_peers_answer_reaches_the_recall(newest_engaged: bool, newer_at: str, first: str) -> None:
+    """Two running nodes disagree (one missed the last e-stop message): both answers arrive and the newer decides,
+    an engage or a release, whichever node holds it and whichever answers first. They reply on the same key:
+    Zenoh's default consolidation kept one reply of the two (the later one, measured), so with the newer answer
+    first the older message decided."""
+    now = time.time_ns()
+    older = EStop(timestamp=Time.from_ns(now - 2_000_000), engaged=not newest_engaged, source="test")
+    newer = EStop(timestamp=Time.from_ns(now - 1_000_000), engaged=newest_engaged, source="test")
+    at = {"ods": newer, "controller": older} if newer_at == "ods" else {"ods": older, "controller": newer}
+    first_node = newer_at if first == "newer" else ("controller" if newer_at == "ods" else "ods")
+    assert _recall_between(at["ods"], at["controller"], first_node) == newer
+
+
+def test_a_release_dated_in_the_future_does_not_unlatch_a_restarted_node() -> None:
+    """A controller answering a release stamped an hour ahead (a wrong clock, or a forged answer) while the ODS
+    holds the engage: the restarting node comes up latched."""
+    now = time.time_ns()
+    engaged = EStop(timestamp=Time.from_ns(now - 1_000_000), engaged=True, source="ctl")
+    forged = EStop(timestamp=Time.from_ns(now + 3_600 * 10**9), engaged=False, source="forged")
+    for first in ("ods", "controller"):
+        assert _recall_between(engaged, forged, first) == engaged
+
+
+def test_an_answer_stamped_in_the_future_is_not_believed() -> None:
+    """A release dated past the clock (a wrong clock, or a forged answer) would win every later recall: ignored."""
+    now = 10_000_000_000
+    engaged = EStop(timestamp=Time.from_ns(now - 1_000_000), engaged=True)
+    forged = EStop(timestamp=Time.from_ns(now + int(3 * FUTURE_TOLERANCE_S * 1e9)), engaged=False)
+    near = EStop(timestamp=Time.from_ns(now + int(0.5 * FUTURE_TOLERANCE_S * 1e9)), engaged=False)
+    assert believable(engaged, now) and believable(near, now) and not believable(forged, now)
+    assert not believable(None, now)
+    assert newest(*(m for m in (engaged, forged) if believable(m, now))) is engaged
