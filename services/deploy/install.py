@@ -21,8 +21,10 @@ import shutil
 import socket
 import subprocess
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from services.deploy import certs as certs_mod
 
@@ -328,8 +330,16 @@ def check(machine: str, prefix: Path, report: Report, reach: bool = True, one_pr
         path = prefix / "etc/orbitemu" / f"{name}.toml"
         try:
             cfg = load(path, ServiceConfig)
-            load_plan(cfg.scenario, cfg.lab)  # the scenario and the lab as the service will compile them
+            plan = load_plan(cfg.scenario, cfg.lab)  # the scenario and the lab as the service will compile them
             scenarios.append((str(cfg.scenario), str(cfg.lab)))
+            if name == "dashboard":  # what the dashboard refuses at start (a lab address without a password)
+                from dashboard.app import build_parser, exposure, options_from
+
+                dargs = build_parser().parse_args(["--config", str(path)])
+                exposure(dargs, cfg.options, options_from(dargs))
+            for sp in plan.sensors.values():  # a real sensor on CAN this process reads: its link
+                if sp.backend == "can" and name in ("control_host", f"ftsensor_{sp.sensor_id}"):
+                    report.add(*_can_link_hint(sp.sensor_id, sp.can))
             opts = ZenohOptions(listen=tuple(cfg.zenoh.listen), connect=tuple(cfg.zenoh.connect),
                                 config_file=cfg.zenoh.config, tls_certificate=cfg.zenoh.certificate,
                                 tls_private_key=cfg.zenoh.private_key)
@@ -413,6 +423,47 @@ def _scenario_wrench_hint(installed: Path, lab: Path, configured: list[tuple[str
     if not seen:
         return "warn", f"no scenario compiled against the lab to compare its sensor wrenches: {'; '.join(broken)}"
     return "ok", f"every sensor's wrench of {seen} scenarios is granted by the access control"
+
+
+def _ip_link(name: str) -> dict[str, Any] | None:
+    """`ip -details -json link show dev NAME` (iproute2): the link, None if there is none."""
+    import json
+
+    r = subprocess.run(["ip", "-d", "-j", "link", "show", "dev", name], capture_output=True, text=True)
+    if r.returncode != 0:
+        return None
+    links = json.loads(r.stdout or "[]")
+    return links[0] if links else None
+
+
+def _can_link_hint(sensor: str, lab: Any, ip_link: Callable[[str], dict[str, Any] | None] = _ip_link
+                   ) -> tuple[str, str]:
+    """Is the CAN link of a real sensor there, up and at the lab file's bit rate? The service cannot bring it up
+    (no capabilities), and python-can's SocketCAN bus takes the link's bit rate, not `can_bitrate`."""
+    if lab is None:
+        return "FAIL", f"sensor {sensor}: backend can, but the lab file gives it no CAN address ([[sensor]] can_*)"
+    if lab.can_interface != "socketcan":
+        return "warn", (f"sensor {sensor}: CAN interface {lab.can_interface!r}: the units' PrivateDevices=yes hides "
+                        "/dev, so under them only SocketCAN (a network link such as can0) works")
+    bring_up = (f"install deploy/systemd/80-orbitemu-can.network into /etc/systemd/network/ (it brings can* up at "
+                f"{lab.can_bitrate} bit/s) and restart systemd-networkd")
+    try:
+        link = ip_link(lab.can_channel)
+    except (OSError, ValueError) as err:  # no iproute2, or output it cannot read
+        return "warn", f"sensor {sensor}: CAN link {lab.can_channel} not checked ({err})"
+    if link is None:
+        return "FAIL", f"sensor {sensor}: no CAN link {lab.can_channel} (is the adapter's driver loaded?); {bring_up}"
+    if link.get("link_type") != "can":
+        return "FAIL", f"sensor {sensor}: {lab.can_channel} is a {link.get('link_type')} link, not CAN"
+    if "UP" not in link.get("flags", []):
+        return "FAIL", (f"sensor {sensor}: CAN link {lab.can_channel} is down (the service cannot bring it up); "
+                        f"{bring_up}")
+    bitrate = ((link.get("linkinfo") or {}).get("info_data") or {}).get("bittiming", {}).get("bitrate")
+    if bitrate is not None and int(bitrate) != lab.can_bitrate:
+        return "warn", (f"sensor {sensor}: CAN link {lab.can_channel} runs at {bitrate} bit/s, the lab file says "
+                        f"can_bitrate = {lab.can_bitrate}: the sensor talks at the link's rate (set it in the "
+                        ".network file)")
+    return "ok", f"sensor {sensor}: CAN link {lab.can_channel} up" + (f" at {bitrate} bit/s" if bitrate else "")
 
 
 #: what the units hide from the services: `ProtectHome=yes` these, `PrivateTmp=yes` the machine's /tmp

@@ -393,6 +393,55 @@ def test_check_names_an_interpreter_or_checkout_the_units_cannot_see(tmp_path: P
     assert _protect_home_hint(launcher, installed_at_root=True)[0] == "warn"
 
 
+def test_check_names_what_the_dashboard_and_a_can_sensor_would_stop_on(tmp_path: Path, cert_dir: Path) -> None:
+    """Two things a service finds only once systemd starts it: the dashboard on a lab address without a password
+    (it refuses to start), and a real sensor's CAN link (missing, not CAN, down, at another bit rate than the lab
+    file's: the unprivileged service cannot bring it up, and SocketCAN ignores `can_bitrate`)."""
+    from services.deploy.install import _can_link_hint
+    from services.interfaces.lab import LabSensor
+
+    p = tmp_path / "root"
+    _install(p, cert_dir, "127.0.0.2", "127.0.0.3")
+    dash = p / "etc/orbitemu/dashboard.toml"
+    dash.write_text(dash.read_text() + '\n[options]\nhost = "192.0.2.10"\n')  # (only written: nothing binds it)
+    r = Report()
+    check("simulator", p, r, reach=False)
+    fails = " | ".join(t for lv, t in r.lines if lv == "FAIL")
+    assert "dashboard.toml" in fails and "needs a password" in fails, fails
+
+    # a scenario reading sensor ft_1 over CAN (the lab file puts it on can0, which this machine lacks)
+    real = tmp_path / "real_ft1.toml"
+    text = (ROOT / "scenarios/collision.toml").read_text()
+    sim_ft1 = '[[sensor]]\nid = "ft_1"\nbackend = "sim"'
+    assert sim_ft1 in text
+    real.write_text(text.replace(sim_ft1, sim_ft1.replace('"sim"', '"can"')))
+    ft1 = p / "etc/orbitemu/ftsensor_ft_1.toml"
+    ft1.write_text(ft1.read_text().replace('scenario = "collision"', f'scenario = "{real}"'))
+    r = Report()
+    check("control", p, r, reach=False)
+    assert any(lv == "FAIL" and "sensor ft_1: no CAN link can0" in t for lv, t in r.lines), r.lines
+
+    lab = LabSensor(id="ft_1", robot="robot_1", can_channel="can7", can_bitrate=1_000_000)
+    assert _can_link_hint("ft_1", None)[0] == "FAIL"
+    assert _can_link_hint("ft_1", LabSensor(id="ft_1", robot="robot_1", can_interface="slcan"))[0] == "warn"
+    # the machine's own links, read with iproute2: none called orbnocan7, and lo is no CAN link
+    level, text = _can_link_hint("ft_1", LabSensor(id="ft_1", robot="robot_1", can_channel="orbnocan7"))
+    assert level == "FAIL" and "no CAN link orbnocan7" in text and "80-orbitemu-can.network" in text, text
+    level, text = _can_link_hint("ft_1", LabSensor(id="ft_1", robot="robot_1", can_channel="lo"))
+    assert level == "FAIL" and "loopback link, not CAN" in text, text
+
+    # a CAN link as `ip -d -j link show` reports one (iproute2's JSON; no CAN adapter or vcan module here)
+    def link(flags: list[str], bitrate: int) -> dict[str, object]:
+        timing = {"bitrate": bitrate, "sample_point": "0.875"}
+        return {"ifname": "can7", "flags": flags, "link_type": "can",
+                "linkinfo": {"info_kind": "can", "info_data": {"state": "ERROR-ACTIVE", "bittiming": timing}}}
+
+    assert _can_link_hint("ft_1", lab, lambda _n: link(["NOARP", "UP", "LOWER_UP", "ECHO"], 1_000_000))[0] == "ok"
+    assert _can_link_hint("ft_1", lab, lambda _n: link(["NOARP", "ECHO"], 1_000_000))[0] == "FAIL"
+    level, text = _can_link_hint("ft_1", lab, lambda _n: link(["NOARP", "UP", "LOWER_UP", "ECHO"], 500_000))
+    assert level == "warn" and "500000 bit/s" in text, text
+
+
 def test_allows_reads_a_rule_set_as_zenoh_does() -> None:
     """`acl.allows`, which `deploy check` uses: access control off lets everything through, a deny beats an allow,
     a rule without flows applies to ingress too, the default permission decides when nothing matches."""
