@@ -178,7 +178,8 @@ def install(machine: str, prefix: Path, simulator: str, control: str, certs_dir:
         _write(prefix / UNIT_DIR / unit, prefixed(prefix, (DEPLOY / "systemd" / unit).read_text()), report)
     for name in m.configs:
         text = addressed(prefixed(prefix, (DEPLOY / "config" / f"{name}.toml").read_text()), simulator, control)
-        _write(etc / f"{name}.toml", text, report, keep_edits=True)
+        # readable by the service user's group only (the dashboard's holds its password hash; `_system_setup`)
+        _write(etc / f"{name}.toml", text, report, mode=0o640, keep_edits=True)
     zen = addressed(prefixed(prefix, (DEPLOY / "zenoh" / m.zenoh).read_text()), simulator, control)
     _write(etc / "zenoh" / m.zenoh, zen, report, keep_edits=True)
     lab_dst = etc / "lab.toml"
@@ -237,6 +238,10 @@ def _system_setup(tls: Path, report: Report) -> None:
         report.add("new" if r.returncode == 0 else "FAIL", f"user orbitemu {r.stderr.strip()}")
     for key in tls.glob("*.key"):
         shutil.chown(key, "root", "orbitemu")
+    for cfg in tls.parent.glob("*.toml"):  # the services' configs (an older install wrote them 0644)
+        if cfg.name != "lab.toml":
+            shutil.chown(cfg, "root", "orbitemu")
+            cfg.chmod(0o640)
     for d in (Path("/var/cache/orbitemu"), Path("/var/lib/orbitemu")):
         for sub in (d, *d.rglob("*")):
             shutil.chown(sub, "orbitemu", "orbitemu")

@@ -346,9 +346,12 @@ def exec_start_prefixed(shipped: Path, prefix: Path, instance: str) -> list[str]
 
 def test_install_is_idempotent_and_keeps_the_users_edits(tmp_path: Path, cert_dir: Path) -> None:
     """A second install changes nothing; an edited config is kept (shipped version beside it as .new); the lab
-    calibration is never overwritten."""
+    calibration is never overwritten; the configs are 0640 (at / owned by root:orbitemu)."""
     p = tmp_path / "root"
     _install(p, cert_dir)
+    # the services' configs are their group's only (the dashboard's holds its password hash)
+    modes = {f.name: f.stat().st_mode & 0o777 for f in (p / "etc/orbitemu").glob("*.toml")}
+    assert modes.pop("lab.toml") == 0o644 and modes and set(modes.values()) == {0o640}, modes
     again = _install(p, cert_dir)
     # (but where this machine's interpreter lives: a pyenv build under /root here, named as the services' problem)
     changed = [x for x in again.lines if x[0] != "ok" and "ProtectHome" not in x[1]]
