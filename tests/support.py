@@ -218,13 +218,24 @@ class Proc:
         return wait_until(find, timeout_s, f"output {pattern!r}")  # type: ignore[return-value]
 
     def stop(self, timeout_s: float = 15.0) -> int:
-        """SIGTERM the process group, SIGKILL after `timeout_s`; returns the exit code."""
+        """SIGTERM the process group, SIGKILL after `timeout_s`; returns the exit code. A process still running then
+        is first asked with SIGUSR1 for every thread's stack (services dump them: `faulthandler`), so a test that
+        fails on a hung shutdown shows where it hung in the output."""
         if self.proc.poll() is None:
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(self.proc.pid, signal.SIGTERM)
             try:
                 self.proc.wait(timeout=timeout_s)
             except subprocess.TimeoutExpired:
+                n = len(self.lines)
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(self.proc.pid, signal.SIGUSR1)
+                deadline = time.monotonic() + 3.0  # the dump is written at once; bounded if there is none
+                while time.monotonic() < deadline and self.proc.poll() is None and not any(
+                        "most recent call first" in x for x in self.lines[n:]):
+                    time.sleep(0.05)
+                time.sleep(0.2)  # the rest of the dump (other threads) through the pipe
+                self.lines.append(f"[tests.support] still running {timeout_s} s after SIGTERM: SIGKILL\n")
                 with contextlib.suppress(ProcessLookupError):
                     os.killpg(self.proc.pid, signal.SIGKILL)
                 self.proc.wait(timeout=10)
